@@ -1,0 +1,4 @@
+"""Scene description: TOML presets validated into frozen records (SI units)."""
+from .load import Frozen, PresetError, count_fluid_particles, lattice_counts, load_preset, replace
+
+__all__ = ["Frozen", "PresetError", "load_preset", "replace", "count_fluid_particles", "lattice_counts"]

@@ -1,0 +1,463 @@
+"""OSC control server: UDP datagrams -> :class:`ferro_art.controls.Controls`.
+
+Address space (docs/osc.md has it in full, with examples)::
+
+    /ferro/magnet/<i>/strength      f     0..1, mapped to [strength_min, strength_max]
+    /ferro/magnet/<i>/position      f f f 0..1 per axis, mapped to the box [position_min, position_max]
+    /ferro/magnet/<i>/on            i     0 off, anything else on (T/F accepted)
+    /ferro/magnet/<i>/direction     f f f axis, any non-zero vector (normalised by magnet_states)
+    /ferro/magnet/<i>/strength_si   f     SI strength, clamped to the same range
+    /ferro/magnet/<i>/position_si   f f f SI position (m), clamped to the same box
+    /ferro/preset                   s     request a preset by name
+    /ferro/reset                    [f]   no argument, or a non-zero number (0 = button release, ignored)
+    /ferro/pause                    i     1 pause, 0 run
+
+Why not python-osc's server (1.10, measured): its threaded UDP server lost most of a flood
+(640 of 20,000 packets arrived), bundles with a future timetag make it sleep in the receive
+path, non-UTF-8 strings raise outside its parse-error handling, a truncated float parses as
+0.0, and NaN or argument-less messages reach handlers. So this module has its own receive
+thread on a plain UDP socket with a large SO_RCVBUF and its own strict parser: every length
+must be consistent with the datagram, strings must be NUL-padded to 4 bytes, no trailing
+bytes. Every exception is caught per packet; a packet never stops input. Timetags are read
+and ignored: everything is applied on arrival (a live instrument must not sleep).
+
+Counting is per datagram: ``received == accepted + rejected``; a bundle is accepted only if
+every message in it is; its valid messages are applied even when a sibling is rejected.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import socket
+import struct
+import threading
+from dataclasses import dataclass
+from typing import Sequence
+
+from ferro_art.controls import Controls
+
+log = logging.getLogger(__name__)
+
+MAX_PACKET = 16384  # bytes; a control surface sends < 1500 (one MTU). Bigger ones are refused.
+MAX_DEPTH = 8  # nesting of bundles
+RCVBUF = 8 * 1024 * 1024  # requested; Linux caps it at net.core.rmem_max (then doubles it)
+PRESET_NAME_MAX = 256
+
+REASONS = (
+    "too_large",  # datagram longer than MAX_PACKET
+    "malformed",  # truncated, bad padding, trailing bytes, bad bundle element size, ...
+    "bad_type_tag",  # missing ',' or a tag this server does not know (arrays '[' ']' included)
+    "bad_string",  # non-UTF-8 string, non-ASCII address
+    "too_deep",  # bundles nested deeper than MAX_DEPTH
+    "unknown_address",
+    "bad_index",  # magnet index not a number or no such magnet
+    "arity",  # wrong number of arguments
+    "bad_type",  # e.g. a string where a number is expected
+    "non_finite",  # NaN or infinity
+    "bad_value",  # e.g. a zero direction vector, an empty preset name
+)
+
+
+class OscReject(Exception):
+    def __init__(self, reason: str, detail: str = ""):
+        assert reason in REASONS, reason
+        self.reason = reason
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+
+
+# ---------------------------------------------------------------------------------------
+# Strict OSC 1.0 parser
+# ---------------------------------------------------------------------------------------
+_BUNDLE = b"#bundle\x00"
+_FIXED = {"i": (4, ">i"), "f": (4, ">f"), "d": (8, ">d"), "h": (8, ">q"), "t": (8, ">Q"),
+          "c": (4, ">I"), "r": (4, ">I"), "m": (4, ">I")}
+_NO_DATA = {"T": True, "F": False, "N": None, "I": math.inf}
+
+
+def _read_string(data: bytes, i: int, what: str) -> tuple[bytes, int]:
+    nul = data.find(b"\x00", i)
+    if nul < 0:
+        raise OscReject("malformed", f"{what} not NUL-terminated")
+    end = i + ((nul - i) // 4 + 1) * 4  # NUL-terminated, padded to a multiple of 4
+    if end > len(data):
+        raise OscReject("malformed", f"{what} padding runs past the datagram")
+    if data[nul:end].strip(b"\x00"):
+        raise OscReject("malformed", f"{what} padding is not NUL")
+    return data[i:nul], end
+
+
+def parse_message(data: bytes) -> tuple[str, tuple, str]:
+    """One OSC message -> (address, args, type tags). Raises :class:`OscReject`."""
+    raw, i = _read_string(data, 0, "address")
+    try:
+        address = raw.decode("ascii")
+    except UnicodeDecodeError:
+        raise OscReject("bad_string", "address is not ASCII") from None
+    if not address.startswith("/"):
+        raise OscReject("malformed", "address must start with '/'")
+    if i == len(data):
+        return address, (), ""  # OSC 1.0 allows a message without a type tag string
+    rawtags, i = _read_string(data, i, "type tags")
+    if not rawtags.startswith(b","):
+        raise OscReject("bad_type_tag", "type tag string must start with ','")
+    try:
+        tags = rawtags[1:].decode("ascii")
+    except UnicodeDecodeError:
+        raise OscReject("bad_type_tag", "type tags are not ASCII") from None
+    args = []
+    n = len(data)
+    for tag in tags:
+        if tag in _FIXED:
+            size, fmt = _FIXED[tag]
+            if i + size > n:
+                raise OscReject("malformed", f"argument '{tag}' truncated")
+            args.append(struct.unpack_from(fmt, data, i)[0])
+            i += size
+        elif tag in ("s", "S"):
+            raw, i = _read_string(data, i, "string argument")
+            try:
+                args.append(raw.decode("utf-8"))
+            except UnicodeDecodeError:
+                raise OscReject("bad_string", "string argument is not UTF-8") from None
+        elif tag == "b":
+            if i + 4 > n:
+                raise OscReject("malformed", "blob size truncated")
+            size = struct.unpack_from(">i", data, i)[0]
+            end = i + 4 + ((size + 3) // 4) * 4
+            if size < 0 or end > n:
+                raise OscReject("malformed", "blob truncated")
+            args.append(bytes(data[i + 4 : i + 4 + size]))
+            i = end
+        elif tag in _NO_DATA:
+            args.append(_NO_DATA[tag])
+        else:
+            raise OscReject("bad_type_tag", f"unsupported type tag {tag!r}")
+    if i != n:
+        raise OscReject("malformed", f"{n - i} trailing bytes")
+    return address, tuple(args), tags
+
+
+def parse_packet(data: bytes, depth: int = 0) -> list[tuple[str, tuple, str]]:
+    """A datagram (message or bundle, nested) -> flat list of messages; timetags are ignored."""
+    if len(data) > MAX_PACKET:
+        raise OscReject("too_large", f"{len(data)} bytes > {MAX_PACKET}")
+    if len(data) % 4:
+        raise OscReject("malformed", "length is not a multiple of 4")
+    if not data.startswith(b"#"):
+        return [parse_message(data)]
+    if not data.startswith(_BUNDLE):
+        raise OscReject("malformed", "address must start with '/'")
+    if depth >= MAX_DEPTH:
+        raise OscReject("too_deep", f"bundles nested deeper than {MAX_DEPTH}")
+    if len(data) < 16:
+        raise OscReject("malformed", "bundle timetag truncated")
+    i, n, out = 16, len(data), []
+    while i < n:
+        if i + 4 > n:
+            raise OscReject("malformed", "bundle element size truncated")
+        size = struct.unpack_from(">i", data, i)[0]
+        if size <= 0 or size % 4 or i + 4 + size > n:
+            raise OscReject("malformed", f"bundle element size {size} inconsistent with the datagram")
+        out.extend(parse_packet(data[i + 4 : i + 4 + size], depth + 1))
+        i += 4 + size
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# Ranges and argument checks
+# ---------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class MagnetRanges:
+    """What normalised 0..1 OSC values map to, and what SI values are clamped to, for one magnet."""
+
+    strength_min: float
+    strength_max: float
+    position_min: tuple
+    position_max: tuple
+
+    def strength(self, u: float) -> float:
+        return self.strength_min + _clamp(u, 0.0, 1.0) * (self.strength_max - self.strength_min)
+
+    def position(self, u: Sequence[float]) -> tuple:
+        return tuple(lo + _clamp(c, 0.0, 1.0) * (hi - lo) for c, lo, hi in zip(u, self.position_min, self.position_max))
+
+    def clamp_strength(self, s: float) -> float:
+        lo, hi = sorted((self.strength_min, self.strength_max))
+        return _clamp(s, lo, hi)
+
+    def clamp_position(self, p: Sequence[float]) -> tuple:
+        return tuple(_clamp(c, min(lo, hi), max(lo, hi)) for c, lo, hi in zip(p, self.position_min, self.position_max))
+
+
+def ranges_from_scene(scene, below: float | None = None) -> list[MagnetRanges]:
+    """A default: strength 0..2x the preset's, position box = the container extended ``below``
+    its floor (default: by its own height), i.e. z in [-below, size_z]."""
+    sx, sy, sz = scene.container.size
+    below = sz if below is None else float(below)
+    out = []
+    for m in scene.magnets:
+        s2 = 2.0 * float(m.strength)
+        out.append(MagnetRanges(min(0.0, s2), max(0.0, s2), (0.0, 0.0, -below), (sx, sy, sz)))
+    return out
+
+
+def _clamp(x, lo, hi):
+    return lo if x < lo else hi if x > hi else x
+
+
+def _numbers(args, n: int) -> list[float]:
+    """Exactly n finite numbers (ints accepted where floats are expected)."""
+    if len(args) != n:
+        raise OscReject("arity", f"expected {n} numbers, got {len(args)} arguments")
+    out = []
+    for a in args:
+        if isinstance(a, bool) or a is None or not isinstance(a, (int, float)):
+            raise OscReject("bad_type", f"expected a number, got {a!r}")
+        a = float(a)
+        if not math.isfinite(a):
+            raise OscReject("non_finite", repr(a))
+        out.append(a)
+    return out
+
+
+def _switch(args) -> bool | None:
+    """One boolean-ish argument: T/F or a number (non-zero = on). ``None`` for no argument."""
+    if len(args) == 0:
+        return None
+    if len(args) != 1:
+        raise OscReject("arity", f"expected 1 argument, got {len(args)}")
+    a = args[0]
+    if isinstance(a, bool):
+        return a
+    return _numbers(args, 1)[0] != 0.0
+
+
+# ---------------------------------------------------------------------------------------
+# Server
+# ---------------------------------------------------------------------------------------
+class OscServer:
+    """Receives OSC on ``host:port`` (port 0: an ephemeral port, see :attr:`address`)."""
+
+    def __init__(self, controls: Controls, ranges: Sequence[MagnetRanges], host: str = "127.0.0.1", port: int = 9000,
+                 status_host: str = "", status_port: int = 9001):
+        self.controls = controls
+        self.ranges = list(ranges)
+        self._host, self._port = host, int(port)
+        self._status = (status_host, int(status_port)) if status_host else None
+        self._sock: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._c = {"received": 0, "accepted": 0, "rejected": 0, "unknown_address": 0, "messages_applied": 0,
+                   "bytes": 0, "status_sent": 0, "status_errors": 0}
+        self._by_reason = {r: 0 for r in REASONS}
+        self.last_reject: str = ""
+
+    # -- lifecycle ----------------------------------------------------------------------
+    def start(self) -> "OscServer":
+        if self._thread is not None:
+            return self
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
+        except OSError:  # pragma: no cover - some kernels refuse; the default still works
+            pass
+        try:
+            sock.bind((self._host, self._port))
+        except OSError as e:
+            sock.close()
+            raise OSError(f"OSC server can not bind {self._host}:{self._port}: {e.strerror or e}") from None
+        # Blocking without a timeout: a timeout makes every recv a poll()+recv pair (measured
+        # slower under a flood). stop() wakes the thread with an empty datagram instead.
+        self._sock = sock
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="osc-server", daemon=True)
+        self._thread.start()
+        log.info("OSC server on %s:%d", *self.address)
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            try:
+                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                    host, port = self.address
+                    s.sendto(b"", ("127.0.0.1" if host in ("0.0.0.0", "") else host, port))
+            except OSError:
+                pass
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """The bound (host, port); the real port when 0 was asked for."""
+        if self._sock is None:
+            raise RuntimeError("OSC server not started")
+        return self._sock.getsockname()[:2]
+
+    @property
+    def port(self) -> int:
+        return self.address[1]
+
+    @property
+    def rcvbuf(self) -> int:
+        """The receive buffer the kernel granted (bytes)."""
+        return self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) if self._sock else 0
+
+    def counters(self) -> dict:
+        """received, accepted, rejected, rejected_by_reason, unknown_address, messages_applied, ..."""
+        with self._lock:
+            d = dict(self._c)
+            d["rejected_by_reason"] = {r: n for r, n in self._by_reason.items() if n}
+            return d
+
+    # -- receive path -------------------------------------------------------------------
+    def _run(self):
+        sock = self._sock
+        while not self._stop.is_set():
+            try:
+                data = sock.recv(65536)
+            except OSError:
+                if self._stop.is_set():
+                    break
+                continue
+            if self._stop.is_set():
+                break  # the wake-up datagram of stop(), or a packet after it: not counted
+            self.handle_datagram(data)
+
+    def handle_datagram(self, data: bytes) -> bool:
+        """Parse and apply one datagram; never raises. True if accepted."""
+        reason = None
+        try:
+            msgs = parse_packet(data)
+        except OscReject as e:
+            reason, self.last_reject, msgs = e.reason, str(e), []
+        except Exception as e:  # a parser bug must not stop input
+            reason, self.last_reject, msgs = "malformed", f"parser error {e!r}", []
+        applied = 0
+        for address, args, _tags in msgs:
+            try:
+                self._apply(address, args)
+                applied += 1
+            except OscReject as e:
+                if reason is None:
+                    reason, self.last_reject = e.reason, f"{address}: {e}"
+            except Exception as e:  # e.g. a Controls check; counted, never raised
+                if reason is None:
+                    reason, self.last_reject = "bad_value", f"{address}: {e!r}"
+        with self._lock:
+            c = self._c
+            c["received"] += 1
+            c["bytes"] += len(data)
+            c["messages_applied"] += applied
+            if reason is None:
+                c["accepted"] += 1
+            else:
+                c["rejected"] += 1
+                self._by_reason[reason] += 1
+                if reason == "unknown_address":
+                    c["unknown_address"] += 1
+        return reason is None
+
+    def _apply(self, address: str, args: tuple) -> None:
+        parts = address.split("/")  # '' 'ferro' ...
+        if len(parts) < 3 or parts[1] != "ferro":
+            raise OscReject("unknown_address", address)
+        ctl = self.controls
+        if len(parts) == 3:
+            what = parts[2]
+            if what == "reset":
+                if _switch(args) is not False:  # no argument, or a press (non-zero)
+                    ctl.request_reset()
+                return
+            if what == "pause":
+                on = _switch(args)
+                if on is None:
+                    raise OscReject("arity", "pause needs 1 argument")
+                ctl.set_paused(on)
+                return
+            if what == "preset":
+                if len(args) != 1:
+                    raise OscReject("arity", f"preset needs 1 string, got {len(args)} arguments")
+                if not isinstance(args[0], str):
+                    raise OscReject("bad_type", "preset needs a string")
+                name = args[0].strip()
+                if not name or len(name) > PRESET_NAME_MAX or not name.isprintable():
+                    raise OscReject("bad_value", "preset name empty, too long or not printable")
+                ctl.request_preset(name)
+                return
+            raise OscReject("unknown_address", address)
+        if len(parts) == 5 and parts[2] == "magnet":
+            idx, what = parts[3], parts[4]
+            if what not in ("strength", "position", "on", "direction", "strength_si", "position_si"):
+                raise OscReject("unknown_address", address)
+            if not idx.isdigit() or not idx.isascii():
+                raise OscReject("bad_index", f"magnet index {idx!r}")
+            i = int(idx)
+            if i >= len(self.ranges):
+                raise OscReject("bad_index", f"no magnet {i} ({len(self.ranges)} magnets)")
+            r = self.ranges[i]
+            if what == "strength":
+                ctl.set_magnet(i, strength=r.strength(_numbers(args, 1)[0]))
+            elif what == "strength_si":
+                ctl.set_magnet(i, strength=r.clamp_strength(_numbers(args, 1)[0]))
+            elif what == "position":
+                ctl.set_magnet(i, position=r.position(_numbers(args, 3)))
+            elif what == "position_si":
+                ctl.set_magnet(i, position=r.clamp_position(_numbers(args, 3)))
+            elif what == "direction":
+                d = _numbers(args, 3)
+                if not any(d):
+                    raise OscReject("bad_value", "direction must not be the zero vector")
+                ctl.set_magnet(i, direction=tuple(d))
+            else:  # on
+                on = _switch(args)
+                if on is None:
+                    raise OscReject("arity", "on needs 1 argument")
+                ctl.set_magnet(i, on=on)
+            return
+        raise OscReject("unknown_address", address)
+
+    # -- status out ---------------------------------------------------------------------
+    def send_status(self, status: dict) -> bool:
+        """Send ``/ferro/status/<key> value`` for each int/float/bool/str entry, as one bundle,
+        to the configured status host:port. Never raises; False when not configured or failed."""
+        if self._status is None:
+            return False
+        try:
+            from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
+            from pythonosc.osc_message_builder import OscMessageBuilder
+
+            bundle = OscBundleBuilder(IMMEDIATELY)
+            for k, v in status.items():
+                if isinstance(v, bool):
+                    v = int(v)
+                if not isinstance(v, (int, float, str)) or (isinstance(v, float) and not math.isfinite(v)):
+                    continue
+                mb = OscMessageBuilder(f"/ferro/status/{k}")
+                mb.add_arg(float(v) if isinstance(v, float) else v)
+                bundle.add_content(mb.build())
+            dgram = bundle.build().dgram
+            sock = self._sock
+            if sock is None:  # not started: a throw-away socket
+                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                    s.sendto(dgram, self._status)
+            else:
+                sock.sendto(dgram, self._status)
+            with self._lock:
+                self._c["status_sent"] += 1
+            return True
+        except Exception as e:
+            log.debug("OSC status not sent: %r", e)
+            with self._lock:
+                self._c["status_errors"] += 1
+            return False

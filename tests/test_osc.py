@@ -1,0 +1,315 @@
+"""OSC server over real loopback UDP: python-osc as the client, raw malformed datagrams, a flood."""
+import math
+import socket
+import struct
+import subprocess
+import sys
+import time
+
+import pytest
+from pythonosc.osc_bundle_builder import OscBundleBuilder
+from pythonosc.osc_message_builder import OscMessageBuilder
+from pythonosc.udp_client import SimpleUDPClient
+
+from ferro_art.controls import Controls, resolve_overrides
+from ferro_art.io.osc import MagnetRanges, OscServer, parse_packet, ranges_from_scene
+from ferro_art.scene.animation import magnet_states
+
+RANGES = [
+    MagnetRanges(0.0, 10.0, (0.0, 0.0, -0.1), (0.2, 0.4, 0.1)),
+    MagnetRanges(-4.0, 4.0, (-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)),
+]
+
+
+def wait_for(pred, timeout=2.0):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if pred():
+            return True
+        time.sleep(0.002)
+    return pred()
+
+
+@pytest.fixture
+def server():
+    controls = Controls()
+    srv = OscServer(controls, RANGES, port=0).start()
+    yield srv, controls
+    srv.stop()
+
+
+def msg(address, *args):
+    mb = OscMessageBuilder(address)
+    for a in args:
+        mb.add_arg(a)
+    return mb.build().dgram
+
+
+def osc_str(s: bytes) -> bytes:
+    return s + b"\x00" * (4 - len(s) % 4)
+
+
+def bundle(timetag: int, *elements: bytes) -> bytes:
+    out = b"#bundle\x00" + struct.pack(">Q", timetag)
+    for e in elements:
+        out += struct.pack(">i", len(e)) + e
+    return out
+
+
+def test_binds_loopback_and_reports_ephemeral_port(server):
+    srv, _ = server
+    host, port = srv.address
+    assert host == "127.0.0.1" and port > 0
+    assert srv.rcvbuf >= 1 << 20  # the large buffer was granted (Linux caps at rmem_max, then doubles)
+
+
+def test_client_sets_strength_position_on_and_flags(server):
+    srv, controls = server
+    client = SimpleUDPClient("127.0.0.1", srv.port)
+    client.send_message("/ferro/magnet/0/strength", 0.25)
+    client.send_message("/ferro/magnet/0/position", [0.5, 0.25, 1.0])
+    client.send_message("/ferro/magnet/1/strength", 1)  # int where a float is expected
+    client.send_message("/ferro/magnet/1/on", 0)
+    client.send_message("/ferro/magnet/1/position_si", [0.5, -2.0, 0.25])  # y clamped to the box
+    client.send_message("/ferro/pause", 1)
+    client.send_message("/ferro/preset", "spiky")
+    client.send_message("/ferro/reset", [])
+    assert wait_for(lambda: srv.counters()["received"] == 8)
+    c = srv.counters()
+    assert c["accepted"] == 8 and c["rejected"] == 0, c
+    snap = controls.snapshot()
+    # normalised -> range: min + u (max - min)
+    assert snap[0]["strength"] == pytest.approx(2.5)
+    assert snap[0]["position"] == pytest.approx((0.1, 0.1, 0.1))
+    assert snap[1]["strength"] == pytest.approx(4.0)
+    assert snap[1]["on"] is False
+    assert snap[1]["position"] == pytest.approx((0.5, -1.0, 0.25))
+    assert controls.paused is True
+    assert controls.consume_preset() == "spiky" and controls.consume_preset() is None
+    assert controls.consume_reset() is True and controls.consume_reset() is False
+    # the snapshot is usable as magnet_states overrides
+    from ferro_art.scene.load import Frozen
+
+    mag = Frozen(dict(type="bar", position=(0, 0, -0.05), direction=(0, 0, 1), strength=1.0, length=0.02,
+                      radius=0.01, turns=1, on=True, keyframes=()))
+    st = magnet_states([mag, mag], 0.0, snap)
+    assert st[0].strength == pytest.approx(2.5) and st[1].on is False
+
+
+def test_strength_si_clamped_and_out_of_range_normalised_clamped(server):
+    srv, controls = server
+    client = SimpleUDPClient("127.0.0.1", srv.port)
+    client.send_message("/ferro/magnet/0/strength_si", 3.5)
+    assert wait_for(lambda: srv.counters()["accepted"] == 1)
+    assert controls.snapshot()[0]["strength"] == 3.5
+    client.send_message("/ferro/magnet/0/strength_si", 1e6)
+    client.send_message("/ferro/magnet/1/strength", -3.0)  # normalised below 0 -> strength_min
+    assert wait_for(lambda: srv.counters()["accepted"] == 3)
+    assert controls.snapshot()[0]["strength"] == 10.0
+    assert controls.snapshot()[1]["strength"] == -4.0
+
+
+def test_nested_bundle_with_future_timetag_applies_at_once(server):
+    srv, controls = server
+    # NTP timetag one hour ahead: python-osc's dispatcher would sleep until then.
+    ntp_now = time.time() + 2208988800
+    future = int((ntp_now + 3600) * 2**32)
+    inner = bundle(future, msg("/ferro/magnet/0/strength", 0.5), msg("/ferro/magnet/1/on", 1))
+    outer = bundle(future, inner, msg("/ferro/magnet/0/position", 0.0, 0.0, 0.0))
+    seq0, _ = controls.last_change()
+    t0 = time.monotonic()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.sendto(outer, srv.address)
+    assert wait_for(lambda: srv.counters()["received"] == 1)
+    dt = time.monotonic() - t0
+    assert dt < 0.5, dt  # applied on arrival, not an hour later
+    assert srv.counters()["accepted"] == 1 and srv.counters()["messages_applied"] == 3
+    snap = controls.snapshot()
+    assert snap[0]["strength"] == 5.0 and snap[1]["on"] is True and snap[0]["position"] == (0.0, 0.0, -0.1)
+    seq, t_change = controls.last_change()
+    assert seq == seq0 + 3 and t0 <= t_change <= time.monotonic()
+    # the same bundle built by python-osc parses identically
+    b = OscBundleBuilder(time.time() + 3600)  # python-osc takes Unix seconds
+    b.add_content(OscMessageBuilder("/ferro/pause").build())
+    assert parse_packet(b.build().dgram) == [("/ferro/pause", (), "")]
+
+
+def malformed_batch():
+    """(datagram, expected reject reason) pairs, each one wrong in one way."""
+    addr = osc_str(b"/ferro/magnet/0/strength")
+    good_pos = msg("/ferro/magnet/0/position", 0.1, 0.2, 0.3)
+    deep = msg("/ferro/reset")
+    for _ in range(10):
+        deep = bundle(1, deep)
+    return [
+        (addr + osc_str(b",f") + b"\x3f\x80", "malformed"),  # truncated float, length not /4
+        (addr + osc_str(b",ff") + struct.pack(">f", 0.5), "malformed"),  # second float missing
+        (addr + osc_str(b",x") + b"\x00\x00\x00\x01", "bad_type_tag"),  # unknown tag
+        (addr + osc_str(b"f") + struct.pack(">f", 0.5), "bad_type_tag"),  # no ','
+        (addr + osc_str(b",[f]") + struct.pack(">f", 0.5), "bad_type_tag"),  # arrays unsupported
+        (osc_str(b"/ferro/preset") + osc_str(b",s") + b"\xff\xfe\xfa\x00", "bad_string"),  # not UTF-8
+        (osc_str(b"/ferro/\xffmagnet") + osc_str(b","), "bad_string"),  # address not ASCII
+        (addr + osc_str(b",f") + struct.pack(">f", math.nan), "non_finite"),
+        (addr + osc_str(b",d") + struct.pack(">d", math.inf), "non_finite"),
+        (msg("/ferro/magnet/0/position", 0.1, 0.2), "arity"),
+        (msg("/ferro/magnet/0/strength", 0.1, 0.2), "arity"),
+        (addr, "arity"),  # argument-less, no type tag string at all
+        (msg("/ferro/magnet/0/strength"), "arity"),  # argument-less with ','
+        (msg("/ferro/pause"), "arity"),
+        (msg("/ferro/magnet/0/strength", "loud"), "bad_type"),
+        (msg("/ferro/preset", 3), "bad_type"),
+        (msg("/ferro/preset", ""), "bad_value"),
+        (msg("/ferro/magnet/0/direction", 0.0, 0.0, 0.0), "bad_value"),
+        (b"\x00" * 60000, "too_large"),
+        (msg("/ferro/preset", "x" * 20000), "too_large"),
+        (b"", "malformed"),
+        (bytes(range(256)) * 4, "malformed"),
+        (addr + osc_str(b",f") + struct.pack(">f", 0.5) + b"\x00\x00\x00\x00", "malformed"),  # trailing
+        (b"/ferro/reset\x00\x01\x00\x00", "malformed"),  # padding not NUL
+        (bundle(1, good_pos)[:-4], "malformed"),  # element size runs past the datagram
+        (b"#bundle\x00\x00\x00", "malformed"),  # timetag truncated
+        (b"#bundlx\x00" + b"\x00" * 8, "malformed"),
+        (deep, "too_deep"),
+        (msg("/foo/bar", 1.0), "unknown_address"),
+        (msg("/ferro/magnet/0/colour", 1.0), "unknown_address"),
+        (msg("/ferro/magnet/7/strength", 0.5), "bad_index"),
+        (msg("/ferro/magnet/-1/strength", 0.5), "bad_index"),
+        (msg("/ferro/magnet/x/strength", 0.5), "bad_index"),
+        (bundle(1, good_pos, msg("/ferro/magnet/0/strength", math.nan)), "non_finite"),  # half-bad bundle
+    ]
+
+
+def test_malformed_packets_are_counted_and_never_stop_input(server):
+    srv, controls = server
+    batch = malformed_batch()
+    # each expectation holds for the parser+handler directly, one by one
+    expected = {}
+    for dgram, reason in batch:
+        expected[reason] = expected.get(reason, 0) + 1
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+        for dgram, _ in batch:
+            s.sendto(dgram, srv.address)
+            time.sleep(0.001)
+        assert wait_for(lambda: srv.counters()["received"] == len(batch))
+        c = srv.counters()
+        assert c["received"] == len(batch)
+        assert c["accepted"] == 0 and c["rejected"] == len(batch)
+        assert c["rejected_by_reason"] == expected, (c, srv.last_reject)
+        assert c["unknown_address"] == expected["unknown_address"]
+        # only the valid half of the half-bad bundle got through
+        assert controls.snapshot() == {0: {"position": pytest.approx((0.02, 0.08, -0.04))}}
+        # still alive: a good message afterwards is applied
+        s.sendto(msg("/ferro/magnet/0/strength", 0.5), srv.address)
+        assert wait_for(lambda: srv.counters()["accepted"] == 1)
+    assert controls.snapshot()[0]["strength"] == 5.0
+    c = srv.counters()
+    assert c["accepted"] + c["rejected"] == c["received"] == len(batch) + 1
+
+
+FLOOD = 20_000
+
+
+def _flood_in_subprocess(port, paced):
+    # A separate process, as a real controller is: same-process senders fight the server for the GIL.
+    pace = "    if k % 500 == 499: time.sleep(0.005)\n" if paced else ""
+    code = (
+        "import socket, struct, time\n"
+        f"good = {msg('/ferro/magnet/1/strength', 0.75)!r}\n"
+        f"bad = {msg('/ferro/magnet/1/strength', math.nan)!r}\n"
+        "s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"
+        "t = time.perf_counter()\n"
+        f"for k in range({FLOOD}):\n"
+        f"    s.sendto(bad if k % 10 == 0 else good, ('127.0.0.1', {port}))\n"
+        + pace
+        + "print(time.perf_counter() - t)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
+    return float(out.stdout)
+
+
+def _wait_quiet(srv):
+    last, t_last = -1, time.monotonic()
+    while time.monotonic() - t_last < 0.3:
+        n = srv.counters()["received"]
+        if n != last:
+            last, t_last = n, time.monotonic()
+        time.sleep(0.02)
+    return srv.counters()
+
+
+def test_flood_paced_is_lossless_and_unpaced_survives(server):
+    srv, controls = server
+    t0 = time.perf_counter()
+    send_s = _flood_in_subprocess(srv.port, paced=True)
+    c = _wait_quiet(srv)
+    # 500-packet bursts every 5 ms (~100k packets/s peak) fit the 8 MB receive buffer
+    assert c["received"] == FLOOD, c
+    assert c["rejected"] == FLOOD // 10 and c["rejected_by_reason"] == {"non_finite": FLOOD // 10}
+    assert c["accepted"] + c["rejected"] == c["received"]
+    print(f"paced flood: {FLOOD} packets sent in {send_s:.3f} s, all received")
+
+    # unpaced: the sender outruns any Python receiver; the kernel drops, the server goes on
+    send_s = _flood_in_subprocess(srv.port, paced=False)
+    c2 = _wait_quiet(srv)
+    got = c2["received"] - c["received"]
+    print(f"unpaced flood: {FLOOD} sent in {send_s:.3f} s ({FLOOD / send_s:.0f}/s), {got} received")
+    assert 0.25 * FLOOD <= got <= FLOOD  # python-osc 1.10's server kept 640 (3 %) here
+    assert c2["accepted"] + c2["rejected"] == c2["received"]
+    assert controls.snapshot()[1]["strength"] == 2.0  # 0.75 of [-4, 4]
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.sendto(msg("/ferro/magnet/1/strength", 0.0), srv.address)
+    assert wait_for(lambda: controls.snapshot()[1]["strength"] == -4.0)
+    print(f"total flood test {time.perf_counter() - t0:.2f} s")
+
+
+def test_handler_throughput():
+    """Parse+apply cost per datagram, measured (no assertion on speed beyond a loose bound)."""
+    srv = OscServer(Controls(), RANGES, port=0)  # not started: handle_datagram directly
+    d = msg("/ferro/magnet/0/position", 0.1, 0.2, 0.3)
+    n = 20_000
+    t = time.perf_counter()
+    for _ in range(n):
+        srv.handle_datagram(d)
+    dt = time.perf_counter() - t
+    print(f"handle_datagram: {dt / n * 1e6:.1f} us per position message ({n / dt:.0f}/s)")
+    assert srv.counters()["accepted"] == n
+    assert dt / n < 1e-3  # a 1 ms per message parser would be a bug (measured ~5 us on 2 cores)
+
+
+def test_status_messages_go_to_the_configured_port():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx:
+        rx.bind(("127.0.0.1", 0))
+        rx.settimeout(2.0)
+        srv = OscServer(Controls(), RANGES, port=0, status_host="127.0.0.1", status_port=rx.getsockname()[1]).start()
+        try:
+            assert srv.send_status({"fps": 29.5, "frame": 120, "drops": 3, "paused": True, "junk": [1]})
+            data = rx.recv(65536)
+        finally:
+            srv.stop()
+    got = {a: args for a, args, _ in parse_packet(data)}
+    assert got["/ferro/status/fps"][0] == pytest.approx(29.5)
+    assert got["/ferro/status/frame"] == (120,) and got["/ferro/status/drops"] == (3,)
+    assert got["/ferro/status/paused"] == (1,) and "/ferro/status/junk" not in got
+    assert OscServer(Controls(), RANGES).send_status({"fps": 1.0}) is False  # not configured
+
+
+def test_port_in_use_is_a_clear_error(server):
+    srv, _ = server
+    with pytest.raises(OSError, match=f"127.0.0.1:{srv.port}"):
+        OscServer(Controls(), RANGES, port=srv.port).start()
+
+
+def test_ranges_from_scene_and_position_z_override():
+    from ferro_art.scene.load import Frozen
+
+    mag = Frozen(dict(type="bar", position=(0.05, 0.05, -0.02), direction=(0, 0, 1), strength=3.0, length=0.02,
+                      radius=0.01, turns=1, on=True, keyframes=()))
+    scene = Frozen(dict(container=Frozen(dict(size=(0.1, 0.1, 0.06))), magnets=(mag,)))
+    (r,) = ranges_from_scene(scene)
+    assert (r.strength_min, r.strength_max) == (0.0, 6.0)
+    assert r.position_min == (0.0, 0.0, -0.06) and r.position_max == (0.1, 0.1, 0.06)
+    ov = resolve_overrides([mag], 0.0, {0: {"strength": 1.0}}, {0: {"position_z": -0.04}})
+    assert ov == {0: {"strength": 1.0, "position": (0.05, 0.05, -0.04)}}
+    st = magnet_states([mag], 0.0, ov)[0]
+    assert st.position == (0.05, 0.05, -0.04) and st.strength == 1.0

@@ -1,0 +1,560 @@
+"""Particle magnetization by the all-pairs dipole sum (paper eq. 6, with the fixes of NOTES section 2).
+
+The model
+---------
+Each particle j is a small uniformly magnetized body of volume V with magnetization
+``M_j = chi H_j`` and moment ``m_j = V M_j``. ``H_j`` -- the field this module returns -- is
+the *macroscopic* field inside the fluid at particle j (so ``M = chi H``, ``H = M / chi``): the
+field that enters the Kelvin force ``mu0 (M.grad) H`` and the spike criterion (eq. 16).
+It satisfies
+
+    H_j = H_ext(x_j) + sum_{i != j} T(x_j - x_i) m_i  -  M_j / 3                     (*)
+
+* ``T(r) = (3 r^ r^T - I) / (4 pi r^3)`` is the dipole tensor (the standard discrete form of
+  eq. 6; the paper's extra ``grad(chi H)`` term of eq. 7-8 is not part of it, NOTES 2).
+* ``-M_j/3`` is the self (cavity / demagnetization) term: the field a uniformly magnetized
+  sphere produces inside itself. Without it a sphere of particles in a uniform field H0 ends
+  up with ``M = chi H0`` instead of the exact ``3 chi H0 / (3 + chi)``. Equivalently the
+  particle is a Clausius-Mossotti dipole ``m = alpha H_loc`` with ``alpha = 3 V chi / (3 + chi)``
+  and local (Lorentz) field ``H_loc = H + M/3``; both forms give the same H.
+* Short-range regularisation: ``1/r -> 1/max(r, s)`` inside T with the smoothing length
+  ``s`` (default: the particle spacing). T stays continuous at r = s, is bounded by
+  ``2/(4 pi s^3)``, is ``-I/(4 pi s^3)`` for coincident particles (no NaN), and is exact for
+  lattice neighbours at r >= s. Bounding the pair coupling also removes the point-dipole
+  "polarization catastrophe" of two particles closer than ~0.8 spacings at large chi.
+
+(*) is the linear system ``A H = H_ext`` with ``A = (1 + chi/3) I - chi V T`` (3N x 3N,
+symmetric). Methods:
+
+* ``krylov`` (default): restarted GMRES(30) in float64 numpy around the float32 Taichi
+  all-pairs product ``T m``. Converges for any chi (tested to 10).
+* ``fixed_point``: the paper's iteration in Clausius-Mossotti form,
+  ``H <- (H_ext + T m(H)) / (1 + chi/3)``; its spectral radius passes 1 near chi ~ 2.5 on a
+  sphere of particles, so it diverges there (reported, never silent).
+* ``neighbours``: the paper's neighbours-only sum (pairs with r < cutoff, default 2 spacings),
+  solved exactly by GMRES: the converged answer differs from the all-pairs one by the
+  truncation error ("error 2" of Fig. 4). ``neighbours_fixed_point`` is the literal paper
+  algorithm (truncated sum + fixed point).
+* ``external``: ``H = H_ext`` (no particle interaction, no demagnetization).
+
+The hot loop
+------------
+``MagnetizationSolver._product`` computes ``P_j = sum_i T~(x_j - x_i) m~_i`` for all targets:
+outer parallel loop over targets (one per thread on CUDA, blocks of targets per core on CPU),
+inner loop over sources in tiles with float32 partial sums held in registers (no atomics);
+positions and moments are struct-of-arrays float32 ``(3, n)`` fields, so the inner loop loads
+contiguous rows that LLVM vectorises on the CPU. Positions are in units of the spacing and the
+``V chi / (4 pi s^3)`` factor is folded into the moments, so the loop is unit free. The i = j
+term is not branched away: with r clamped to s it is exactly ``-m_j / s^3`` and is added back
+after the loop. Flops per pair (FMA = 2, rsqrt = 1): 3 (difference) + 5 (r^2) + 1 (clamp)
++ 1 (rsqrt) + 2 (1/r^2, 1/r^3) + 5 (m.r) + 2 (3 m.r / r^2) + 9 (accumulate 3 components)
+= 28 (``FLOPS_PER_PAIR``).
+"""
+import math
+import time
+import warnings
+
+import numpy as np
+import taichi as ti
+
+from . import backend
+
+FOUR_PI = 4.0 * math.pi
+FLOPS_PER_PAIR = 28
+TILE = 1024  # sources per partial sum (float32 accumulation error ~ (TILE + N/TILE) eps)
+METHODS = ("krylov", "fixed_point", "neighbours", "neighbours_fixed_point", "external")
+
+
+# --------------------------------------------------------------------------------------
+# numpy reference (float64)
+# --------------------------------------------------------------------------------------
+def dipole_tensor(r, smoothing):
+    """Regularised dipole tensor T(r) (…,3,3): ``(3 r r^T / d^5 - I / d^3) / (4 pi)``, d = max(|r|, s)."""
+    r = np.asarray(r, float)
+    d = np.maximum(np.linalg.norm(r, axis=-1), smoothing)
+    inv3 = 1.0 / d**3
+    inv5 = inv3 / d**2
+    t = 3.0 * r[..., :, None] * r[..., None, :] * inv5[..., None, None] - np.eye(3) * inv3[..., None, None]
+    return t / FOUR_PI
+
+
+def dipole_sum_numpy(positions, moments, smoothing, cutoff=None, targets=None, chunk=256):
+    """``sum_{i != j} T(x_j - x_i) m_i`` (N,3) for targets j (all by default), vectorised in chunks.
+
+    The reference the Taichi product is tested and benchmarked against (float64, memory
+    bounded by ``chunk * N`` pairs at a time).
+    """
+    x = np.asarray(positions, float)
+    m = np.asarray(moments, float)
+    idx = np.arange(len(x)) if targets is None else np.asarray(targets)
+    out = np.empty((len(idx), 3))
+    s2 = smoothing * smoothing
+    for a in range(0, len(idx), chunk):
+        tj = idx[a : a + chunk]
+        r = x[tj, None, :] - x[None, :, :]  # (c, N, 3)
+        r2 = np.einsum("cnk,cnk->cn", r, r)
+        d2 = np.maximum(r2, s2)
+        inv3 = d2**-1.5
+        inv3[np.arange(len(tj)), tj] = 0.0  # i != j
+        if cutoff is not None:
+            inv3[r2 >= cutoff * cutoff] = 0.0
+        mr = np.einsum("cnk,nk->cn", r, m)
+        w = 3.0 * mr * inv3 / d2
+        out[a : a + chunk] = (np.einsum("cn,cnk->ck", w, r) - inv3 @ m) / FOUR_PI
+    return out
+
+
+def dense_interaction_matrix(positions, volume, chi, spacing=None, smoothing=None, cutoff=None):
+    """The 3N x 3N matrix A of (*), ``A H.ravel() = H_ext.ravel()`` (H ordered particle-major)."""
+    x = np.asarray(positions, float)
+    n = len(x)
+    s = float(spacing) if spacing is not None else float(volume) ** (1.0 / 3.0)
+    sm = s if smoothing is None else float(smoothing)
+    r = x[:, None, :] - x[None, :, :]
+    t = dipole_tensor(r, sm)
+    t[np.arange(n), np.arange(n)] = 0.0
+    if cutoff is not None:
+        t[np.linalg.norm(r, axis=-1) >= cutoff] = 0.0
+    a = -chi * volume * t.transpose(0, 2, 1, 3).reshape(3 * n, 3 * n)
+    a[np.diag_indices(3 * n)] += 1.0 + chi / 3.0
+    return a
+
+
+def solve_dense(positions, volume, chi, h_ext, spacing=None, smoothing=None, cutoff=None):
+    """Direct solve of (*) with ``np.linalg.solve`` (small N only: O(N^3), 72 N^2 bytes)."""
+    x = np.asarray(positions, float)
+    b = np.broadcast_to(np.asarray(h_ext, float), x.shape).ravel()
+    a = dense_interaction_matrix(x, volume, chi, spacing, smoothing, cutoff)
+    return np.linalg.solve(a, b).reshape(-1, 3)
+
+
+# --------------------------------------------------------------------------------------
+# GMRES(m), float64, matrix-free
+# --------------------------------------------------------------------------------------
+def gmres(matvec, b, x0, tol=1e-6, max_iter=100, restart=30, callback=None):
+    """Restarted GMRES for ``matvec(x) = b`` (flat float64 vectors).
+
+    Returns ``(x, info)``; info: iterations (Krylov steps), matvecs, residual (true relative
+    residual ``|b - A x| / |b|`` recomputed at every restart), converged, reason.
+    ``callback(iteration, x_k, residual_estimate)`` is called after every Krylov step.
+    """
+    bnorm = float(np.linalg.norm(b))
+    x = np.array(x0, dtype=float, copy=True)
+    info = dict(iterations=0, matvecs=0, residual=0.0, converged=True, reason="")
+    if bnorm == 0.0:
+        x[:] = 0.0
+        return x, info
+    r = b - matvec(x)
+    info["matvecs"] += 1
+    beta = float(np.linalg.norm(r))
+    res = beta / bnorm
+    it = 0
+    best_x, best_res = x.copy(), res
+    while True:
+        if not np.isfinite(res):
+            info.update(converged=False, reason="non-finite residual")
+            x, res = best_x, best_res
+            break
+        if res <= tol:
+            break
+        if it >= max_iter:
+            info.update(converged=False, reason=f"max_iter={max_iter} reached")
+            break
+        m = min(restart, max_iter - it)
+        vs = np.zeros((m + 1, len(b)))
+        hh = np.zeros((m + 1, m))
+        cs = np.zeros(m)
+        sn = np.zeros(m)
+        g = np.zeros(m + 1)
+        vs[0] = r / beta
+        g[0] = beta
+        k_used = 0
+        for k in range(m):
+            w = matvec(vs[k])
+            info["matvecs"] += 1
+            it += 1
+            for i in range(k + 1):  # modified Gram-Schmidt
+                hh[i, k] = np.dot(w, vs[i])
+                w -= hh[i, k] * vs[i]
+            hk = float(np.linalg.norm(w))
+            hh[k + 1, k] = hk
+            if hk > 0.0:
+                vs[k + 1] = w / hk
+            for i in range(k):  # previous Givens rotations
+                t = cs[i] * hh[i, k] + sn[i] * hh[i + 1, k]
+                hh[i + 1, k] = -sn[i] * hh[i, k] + cs[i] * hh[i + 1, k]
+                hh[i, k] = t
+            den = math.hypot(hh[k, k], hh[k + 1, k])
+            if den == 0.0 or not np.isfinite(den):
+                k_used = k
+                break
+            cs[k], sn[k] = hh[k, k] / den, hh[k + 1, k] / den
+            hh[k, k] = den
+            hh[k + 1, k] = 0.0
+            g[k + 1] = -sn[k] * g[k]
+            g[k] = cs[k] * g[k]
+            k_used = k + 1
+            est = abs(g[k + 1]) / bnorm
+            if callback is not None:
+                y = np.linalg.solve(np.triu(hh[: k + 1, : k + 1]), g[: k + 1])
+                callback(it, x + vs[: k + 1].T @ y, est)
+            if est <= tol or hk == 0.0:
+                break
+        if k_used == 0:
+            info.update(converged=False, reason="GMRES breakdown (singular or non-finite operator)")
+            break
+        y = np.linalg.solve(np.triu(hh[:k_used, :k_used]), g[:k_used])
+        x = x + vs[:k_used].T @ y
+        r = b - matvec(x)
+        info["matvecs"] += 1
+        beta = float(np.linalg.norm(r))
+        prev, res = res, beta / bnorm
+        if np.isfinite(res) and res < best_res:
+            best_x, best_res = x.copy(), res
+        if np.isfinite(res) and res > tol and res > 0.5 * prev and est <= tol:
+            # GMRES thinks it converged but the true residual does not follow: the float32
+            # product's rounding floor is above tol
+            info.update(converged=False, reason=f"stalled at residual {res:.2e} (float32 product floor)")
+            x, res = best_x, best_res
+            break
+    info["iterations"] = it
+    info["residual"] = float(res)
+    return x, info
+
+
+# --------------------------------------------------------------------------------------
+# Taichi solver
+# --------------------------------------------------------------------------------------
+@ti.data_oriented
+class MagnetizationSolver:
+    """All-pairs magnetization of up to ``n_max`` particles.
+
+    Fields: ``H`` (vec3, n_max): macroscopic field at each particle [A/m] (see module doc);
+    ``M`` (vec3, n_max) = chi H [A/m]. Both are valid for the first n after :meth:`solve`.
+    """
+
+    def __init__(self, n_max: int):
+        self.n_max = int(n_max)
+        n = self.n_max
+        self.H = ti.Vector.field(3, ti.f32, shape=n)
+        self.M = ti.Vector.field(3, ti.f32, shape=n)
+        # struct-of-arrays staging for the hot loop (positions / spacing, folded moments, output)
+        self.pos = ti.field(ti.f32, shape=(3, n))
+        self.mom = ti.field(ti.f32, shape=(3, n))
+        self.out = ti.field(ti.f32, shape=(3, n))
+        self._mom_np = np.zeros((3, n), np.float32)
+        self._x_in = None  # vec3 staging fields for the numpy API, made on first use
+        self._h_in = None
+        self._h_prev = None
+        self._n_prev = -1
+        self.last_info: dict = {}
+
+    # ---- kernels -----------------------------------------------------------------------
+    @ti.kernel
+    def _load_positions(self, x_field: ti.template(), n: ti.i32, inv_s: ti.f32):
+        for i in range(n):
+            for c in ti.static(range(3)):
+                self.pos[c, i] = x_field[i][c] * inv_s
+
+    @ti.kernel
+    def _product(self, n: ti.i32, rc2: ti.f32, cut2: ti.f32, use_cut: ti.template()):
+        """out[:, j] = sum_{i != j} T~(x_j - x_i) m~_i; T~ = 3 r r^T/d^5 - I/d^3, d = max(r, rc)."""
+        irc3 = 1.0 / (rc2 * ti.sqrt(rc2))
+        ntiles = (n + TILE - 1) // TILE
+        ti.loop_config(block_dim=128)
+        for j in range(n):
+            xj = self.pos[0, j]
+            yj = self.pos[1, j]
+            zj = self.pos[2, j]
+            ax = 0.0
+            ay = 0.0
+            az = 0.0
+            for t in range(ntiles):
+                bx = 0.0
+                by = 0.0
+                bz = 0.0
+                for i in range(t * TILE, ti.min((t + 1) * TILE, n)):
+                    dx = xj - self.pos[0, i]
+                    dy = yj - self.pos[1, i]
+                    dz = zj - self.pos[2, i]
+                    mx = self.mom[0, i]
+                    my = self.mom[1, i]
+                    mz = self.mom[2, i]
+                    r2 = dx * dx + dy * dy + dz * dz
+                    d2 = ti.max(r2, rc2)
+                    ir = ti.rsqrt(d2)
+                    ir2 = ir * ir
+                    ir3 = ir * ir2
+                    if ti.static(use_cut):
+                        ir3 = ti.select(r2 < cut2, ir3, 0.0)
+                    s = 3.0 * (mx * dx + my * dy + mz * dz) * ir2
+                    bx += (s * dx - mx) * ir3
+                    by += (s * dy - my) * ir3
+                    bz += (s * dz - mz) * ir3
+                ax += bx
+                ay += by
+                az += bz
+            # the i = j term above is T~(0) m_j = -m_j / rc^3: remove it
+            self.out[0, j] = ax + self.mom[0, j] * irc3
+            self.out[1, j] = ay + self.mom[1, j] * irc3
+            self.out[2, j] = az + self.mom[2, j] * irc3
+
+    @ti.kernel
+    def _store(self, n: ti.i32, h: ti.types.ndarray(), chi: ti.f32):
+        for i in range(n):
+            v = ti.Vector([h[i, 0], h[i, 1], h[i, 2]], ti.f32)
+            self.H[i] = v
+            self.M[i] = chi * v
+
+    # ---- operator ----------------------------------------------------------------------
+    def _setup(self, x_field, n, volume, chi, spacing, smoothing, cutoff):
+        s = float(spacing)
+        self._n = n
+        self._chi = float(chi)
+        self._coef = float(volume) * float(chi) / (FOUR_PI * s**3)  # m~ = coef * H
+        sm = s if smoothing is None else float(smoothing)
+        self._rc2 = (sm / s) ** 2
+        cut = 2.0 * s if cutoff is None else float(cutoff)
+        self._cut2 = (cut / s) ** 2
+        self._load_positions(x_field, n, 1.0 / s)
+
+    def dipole_sum(self, h, use_cut=False):
+        """``sum_{i != j} chi V T(x_j - x_i) H_i`` (n,3) for the positions of the last setup."""
+        n = self._n
+        self._mom_np[:, :n] = (self._coef * np.asarray(h, float).reshape(n, 3)).T
+        self._mom_np[:, n:] = 0.0
+        self.mom.from_numpy(self._mom_np)
+        self._product(n, self._rc2, self._cut2, bool(use_cut))
+        # T~(r/s) m~ = 4 pi s^3 T(r) (V chi / (4 pi s^3)) H = chi V T(r) H: already in A/m
+        return self.out.to_numpy()[:, :n].T.astype(float)
+
+    def apply(self, h, use_cut=False):
+        """``A H`` (flat) of (*)."""
+        hh = np.asarray(h, float).reshape(-1, 3)
+        return ((1.0 + self._chi / 3.0) * hh - self.dipole_sum(hh, use_cut)).ravel()
+
+    # ---- solve -------------------------------------------------------------------------
+    def solve(
+        self,
+        x_field,
+        n,
+        h_ext_field,
+        volume,
+        chi,
+        spacing,
+        method="krylov",
+        tol=1e-6,
+        max_iter=100,
+        warm_start=True,
+        smoothing=None,
+        cutoff=None,
+        restart=30,
+        callback=None,
+    ) -> dict:
+        """Solve (*) for the first n particles; the result goes to ``self.H`` and ``self.M``.
+
+        x_field, h_ext_field: ti.Vector.field(3, f32) [m], [A/m]. Returns a dict with
+        iterations, residual (relative, |H_ext - A H| / |H_ext|), converged, seconds, method,
+        matvecs, reason (why not converged; "" otherwise). Never leaves NaN in H: on a
+        non-finite residual it keeps the best finite iterate and says so.
+        """
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        n = int(n)
+        if n > self.n_max:
+            raise ValueError(f"n = {n} > n_max = {self.n_max}")
+        t0 = time.perf_counter()
+        b = h_ext_field.to_numpy()[:n].astype(float)
+        info = dict(method=method, n=n, iterations=0, matvecs=0, residual=0.0, converged=True, reason="")
+        if not np.all(np.isfinite(b)):
+            info.update(converged=False, reason="non-finite H_ext")
+            b = np.nan_to_num(b, nan=0.0, posinf=0.0, neginf=0.0)
+        if method == "external" or n == 0:
+            h = b
+        else:
+            self._setup(x_field, n, volume, chi, spacing, smoothing, cutoff)
+            use_cut = method.startswith("neighbours")
+            x0 = b / (1.0 + chi / 3.0)  # the uniform-sphere guess
+            if warm_start and self._n_prev == n and self._h_prev is not None and np.all(np.isfinite(self._h_prev)):
+                x0 = self._h_prev
+            if method in ("krylov", "neighbours"):
+                hflat, ginfo = gmres(
+                    lambda v: self.apply(v, use_cut), b.ravel(), x0.ravel(), tol, max_iter, restart, callback
+                )
+                h = hflat.reshape(n, 3)
+            else:
+                h, ginfo = self._fixed_point(b, x0, chi, tol, max_iter, use_cut, callback)
+            reason = info["reason"]
+            info.update(ginfo)
+            if reason:
+                info.update(converged=False, reason=(reason + "; " + ginfo["reason"]).strip("; "))
+        if not np.all(np.isfinite(h)):  # belt and braces: never hand NaN to the SPH
+            h = b / (1.0 + chi / 3.0)
+            info.update(converged=False, reason=(info["reason"] + "; non-finite H replaced").strip("; "))
+        self._store(n, np.ascontiguousarray(h, dtype=np.float32), float(chi))
+        self._h_prev = h.copy()
+        self._n_prev = n
+        info["seconds"] = time.perf_counter() - t0
+        self.last_info = info
+        return info
+
+    def _fixed_point(self, b, x0, chi, tol, max_iter, use_cut, callback):
+        """The paper's iteration, Clausius-Mossotti form: H <- (H_ext + T m(H)) / (1 + chi/3)."""
+        bnorm = float(np.linalg.norm(b)) or 1.0
+        h = x0.copy()
+        best_h, best_res = h.copy(), np.inf
+        res = np.inf
+        info = dict(iterations=0, matvecs=0, converged=False, reason="")
+        for it in range(max_iter + 1):
+            p = self.dipole_sum(h, use_cut)
+            info["matvecs"] += 1
+            res = float(np.linalg.norm(b - ((1.0 + chi / 3.0) * h - p))) / bnorm
+            if not np.isfinite(res):
+                info["reason"] = "non-finite residual (diverged)"
+                break
+            if res < best_res:
+                best_h, best_res = h.copy(), res
+            if res <= tol:
+                info["converged"] = True
+                break
+            if res > 1e3 * max(best_res, tol) and it > 3:
+                info["reason"] = f"diverged (residual {res:.2e} after {it} iterations)"
+                break
+            if it == max_iter:
+                info["reason"] = f"max_iter={max_iter} reached"
+                break
+            h = (b + p) / (1.0 + chi / 3.0)
+            info["iterations"] = it + 1
+            if callback is not None:
+                callback(it + 1, h.ravel(), None)
+        info["residual"] = float(best_res if not info["converged"] else res)
+        return (h if info["converged"] else best_h), info
+
+
+# --------------------------------------------------------------------------------------
+# numpy API
+# --------------------------------------------------------------------------------------
+_SOLVERS: dict = {}
+
+
+def _solver_for(n: int) -> MagnetizationSolver:
+    """One cached solver per power-of-two size (each new instance compiles its kernels)."""
+    backend.init("auto")
+    cap = max(256, 1 << (max(n, 1) - 1).bit_length())
+    if cap not in _SOLVERS:
+        _SOLVERS[cap] = MagnetizationSolver(cap)
+    return _SOLVERS[cap]
+
+
+def _stage(solver, positions, h_ext):
+    x = np.asarray(positions, float).reshape(-1, 3)
+    n = len(x)
+    b = np.broadcast_to(np.asarray(h_ext, float), x.shape)
+    if solver._x_in is None:
+        solver._x_in = ti.Vector.field(3, ti.f32, shape=solver.n_max)
+        solver._h_in = ti.Vector.field(3, ti.f32, shape=solver.n_max)
+    xs = np.zeros((solver.n_max, 3), np.float32)
+    hs = np.zeros((solver.n_max, 3), np.float32)
+    xs[:n] = x
+    hs[:n] = b
+    solver._x_in.from_numpy(xs)
+    solver._h_in.from_numpy(hs)
+    return n
+
+
+def solve_magnetization(
+    positions,
+    particle_volume,
+    chi,
+    h_ext,
+    method="krylov",
+    tol=1e-6,
+    max_iter=200,
+    spacing=None,
+    return_info=False,
+    smoothing=None,
+    cutoff=None,
+    warm_start=False,
+):
+    """Macroscopic field H (N,3) [A/m] at each particle (``M = chi H``), see the module doc.
+
+    positions (N,3) [m]; particle_volume [m^3]; h_ext (N,3) or (3,) [A/m]; spacing [m]
+    defaults to ``particle_volume ** (1/3)`` (also the default smoothing length; the
+    neighbours cutoff defaults to 2 spacings). If the solve does not converge a warning is
+    issued and the best iterate is returned; ``return_info=True`` returns ``(H, info)``.
+    """
+    solver = _solver_for(len(np.asarray(positions).reshape(-1, 3)))
+    n = _stage(solver, positions, h_ext)
+    s = float(particle_volume) ** (1.0 / 3.0) if spacing is None else float(spacing)
+    if not warm_start:
+        solver._n_prev = -1
+    info = solver.solve(
+        solver._x_in, n, solver._h_in, particle_volume, chi, s, method, tol, max_iter,
+        warm_start=warm_start, smoothing=smoothing, cutoff=cutoff,
+    )
+    h = solver.H.to_numpy()[:n].astype(float)
+    if not info["converged"]:
+        warnings.warn(
+            f"magnetization ({method}, chi={chi}) not converged: residual {info['residual']:.3e}"
+            f" after {info['iterations']} iterations ({info['reason']})",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return (h, info) if return_info else h
+
+
+def convergence_history(
+    positions,
+    volume,
+    chi,
+    h_ext,
+    method="krylov",
+    max_iter=60,
+    spacing=None,
+    reference=None,
+    tol=0.0,
+    smoothing=None,
+    cutoff=None,
+):
+    """Per-iteration convergence of one solve from the cold start (for Fig. 4-like reports).
+
+    Returns a list of dicts ``(iteration, seconds, residual, rmse_vs_reference)``: the true
+    relative residual of the full (all-pairs) system and the RMS of ``|H_k - H_ref|`` over the
+    particles relative to the RMS of ``|H_ref|``. ``reference`` defaults to a tight Krylov
+    solve of the all-pairs system (dense solve for N <= 600). Iteration 0 is the initial guess.
+    """
+    x = np.asarray(positions, float).reshape(-1, 3)
+    b = np.broadcast_to(np.asarray(h_ext, float), x.shape).astype(float)
+    s = float(volume) ** (1.0 / 3.0) if spacing is None else float(spacing)
+    if reference is None:
+        if len(x) <= 600:
+            reference = solve_dense(x, volume, chi, b, s, smoothing)
+        else:
+            reference = solve_magnetization(x, volume, chi, b, "krylov", 1e-7, 500, s, smoothing=smoothing)
+    ref = np.asarray(reference, float)
+    ref_rms = float(np.sqrt(np.mean(np.sum(ref**2, axis=1)))) or 1.0
+    solver = _solver_for(len(x))
+    n = _stage(solver, x, b)
+    solver._n_prev = -1
+    rows = []
+    bnorm = float(np.linalg.norm(b)) or 1.0
+    clock = dict(start=time.perf_counter(), paused=0.0)
+
+    def record(it, hk):
+        # measuring costs an extra all-pairs product: keep it out of the solve's timing
+        t_in = time.perf_counter()
+        elapsed = t_in - clock["start"] - clock["paused"]
+        hk = np.asarray(hk, float).reshape(-1, 3)
+        res = float(np.linalg.norm(b.ravel() - solver.apply(hk, False))) / bnorm
+        rmse = float(np.sqrt(np.mean(np.sum((hk - ref) ** 2, axis=1)))) / ref_rms
+        rows.append(dict(iteration=it, seconds=elapsed, residual=res, rmse_vs_reference=rmse))
+        clock["paused"] += time.perf_counter() - t_in
+
+    solver._setup(solver._x_in, n, volume, chi, s, smoothing, cutoff)
+    record(0, b / (1.0 + chi / 3.0))
+    clock.update(start=time.perf_counter(), paused=0.0)
+    solver.solve(
+        solver._x_in, n, solver._h_in, volume, chi, s, method, tol, max_iter,
+        warm_start=False, smoothing=smoothing, cutoff=cutoff, callback=lambda it, hk, est: record(it, hk),
+    )
+    return rows

@@ -530,7 +530,7 @@ def convergence_history(
         if len(x) <= 600:
             reference = solve_dense(x, volume, chi, b, s, smoothing)
         else:
-            reference = solve_magnetization(x, volume, chi, b, "krylov", 1e-7, 500, s, smoothing=smoothing)
+            reference = solve_magnetization(x, volume, chi, b, "krylov", 3e-7, 500, s, smoothing=smoothing)
     ref = np.asarray(reference, float)
     ref_rms = float(np.sqrt(np.mean(np.sum(ref**2, axis=1)))) or 1.0
     solver = _solver_for(len(x))

@@ -1,0 +1,528 @@
+"""Where frames go: video files and streams (ffmpeg), an MJPEG preview in the browser, raw stdout.
+
+Every sink takes RGB frames, ``(height, width, 3)`` uint8 (floats in 0..1 are converted), via
+``write(frame)`` and ends with ``close()``.
+
+- :class:`FfmpegSink`  the ffmpeg binary of imageio-ffmpeg, rawvideo rgb24 on its stdin ->
+  H.264 yuv420p. ``.mp4``/``.mov``/``.m4v`` are written as *fragmented* MP4 (``empty_moov``, a
+  fragment per frame, packets flushed at once), so an interrupted render leaves a playable
+  file (``+faststart`` would rewrite the file at the end and leave nothing playable). If the
+  Python process dies, ffmpeg reads EOF and finishes the file with every frame written; if
+  ffmpeg itself is killed, the frames still inside x264 are lost (its lookahead and B-frames:
+  18 frames at preset veryfast, measured; ``tune="zerolatency"`` trades quality for none). ``.ts`` and ``udp://``/``srt://``
+  are MPEG-TS, ``rtmp://`` is FLV, ``.mkv`` Matroska. URLs are encoded for low latency
+  (``-tune zerolatency``, a keyframe every second). An offline render writes straight into it:
+  ``write`` blocks while ffmpeg is busy, so nothing is ever dropped.
+- :class:`MjpegPreview`  a small HTTP server: ``/`` a page, ``/stream.mjpg`` the frames as
+  multipart JPEG, ``/stats.json`` whatever the loop last set. ``write`` never blocks.
+- :class:`RawStdoutSink`  raw RGB bytes to a binary stream (``| ffplay -f rawvideo ...``).
+- :class:`LiveSink`  wraps a sink factory for live use: latest frame wins, a background thread
+  writes, a slow receiver never blocks the simulation (drops are counted), and a failing
+  endpoint is logged and re-opened with exponential backoff while the simulation goes on.
+
+ffprobe is not shipped with imageio-ffmpeg: :func:`probe` parses the stream list that
+``ffmpeg -i FILE`` prints on stderr; exact frame counts come from decoding
+(``imageio_ffmpeg.count_frames_and_secs``).
+"""
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import os
+import re
+import subprocess
+import sys
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Callable
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+class SinkError(RuntimeError):
+    """A sink that can not take frames (ffmpeg failed, endpoint gone, ...)."""
+
+
+def ffmpeg_exe() -> str:
+    import imageio_ffmpeg
+
+    return imageio_ffmpeg.get_ffmpeg_exe()
+
+
+def as_rgb8(frame, width: int | None = None, height: int | None = None) -> np.ndarray:
+    """A C-contiguous (height, width, 3) uint8 array; floats are read as 0..1."""
+    a = np.asarray(frame)
+    if a.ndim != 3 or a.shape[2] != 3:
+        raise ValueError(f"frame must be (height, width, 3) RGB, got shape {a.shape}")
+    if width is not None and (a.shape[0], a.shape[1]) != (height, width):
+        raise ValueError(f"frame is {a.shape[1]}x{a.shape[0]}, sink expects {width}x{height}")
+    if a.dtype != np.uint8:
+        if not np.issubdtype(a.dtype, np.floating):
+            raise ValueError(f"frame must be uint8 or float in 0..1, got {a.dtype}")
+        a = (np.clip(a, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    return np.ascontiguousarray(a)
+
+
+# ---------------------------------------------------------------------------------------
+# ffmpeg
+# ---------------------------------------------------------------------------------------
+_URL = re.compile(r"^([a-z][a-z0-9+.-]*)://", re.I)
+
+
+def container_for(target: str) -> tuple[str, bool]:
+    """(ffmpeg muxer, is_live_url) for an output path or URL."""
+    m = _URL.match(target)
+    if m:
+        scheme = m.group(1).lower()
+        if scheme in ("udp", "srt", "rtp", "tcp"):
+            return ("rtp_mpegts" if scheme == "rtp" else "mpegts"), True
+        if scheme in ("rtmp", "rtmps"):
+            return "flv", True
+        if scheme == "file":
+            return container_for(target[len("file://"):])
+        raise ValueError(f"unsupported stream URL scheme {scheme!r} in {target!r}: use udp://, srt://, rtmp:// or a file")
+    ext = os.path.splitext(target)[1].lower()
+    muxers = {".mp4": "mp4", ".m4v": "mp4", ".mov": "mov", ".ts": "mpegts", ".mkv": "matroska", ".flv": "flv"}
+    if ext not in muxers:
+        raise ValueError(f"unsupported output file type {ext or '(none)'!r} for {target!r}: use .mp4, .mov, .ts, .mkv or .flv")
+    return muxers[ext], False
+
+
+class FfmpegSink:
+    """Frames -> ffmpeg -> H.264 file or stream.
+
+    ``audio``: a file muxed in as AAC. With ``duration`` (seconds, e.g. the render length) the
+    audio is cut there exactly; without it ffmpeg's ``-shortest`` ends the output with the
+    shorter stream, which (ffmpeg 9, measured) can lose the last 1-2 video frames.
+    """
+
+    def __init__(self, target: str, width: int, height: int, fps: float, audio: str | None = None,
+                 duration: float | None = None, crf: int = 20, preset: str = "veryfast",
+                 tune: str | None = None, extra_args: tuple = ()):
+        if width % 2 or height % 2:
+            raise ValueError(f"H.264 yuv420p needs an even frame size, got {width}x{height}")
+        if audio is not None and not os.path.isfile(audio):
+            raise SinkError(f"audio file not found: {audio!r}")
+        self.target, self.width, self.height, self.fps = str(target), int(width), int(height), float(fps)
+        muxer, self.live = container_for(self.target)
+        if not self.live:
+            d = os.path.dirname(os.path.abspath(self.target))
+            if not os.path.isdir(d):
+                raise SinkError(f"output folder does not exist: {d!r}")
+        cmd = [ffmpeg_exe(), "-hide_banner", "-nostdin", "-nostats", "-loglevel", "warning", "-y",
+               "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{self.width}x{self.height}", "-r", f"{self.fps:g}",
+               "-i", "pipe:0"]
+        if audio is not None:
+            cmd += (["-t", f"{float(duration):.6f}"] if duration else []) + ["-i", str(audio)]
+            cmd += ["-map", "0:v:0", "-map", "1:a:0", "-c:a", "aac", "-b:a", "192k"]
+            if not duration:
+                cmd += ["-shortest"]
+        cmd += ["-c:v", "libx264", "-pix_fmt", "yuv420p", "-preset", preset, "-crf", str(crf)]
+        if self.live:
+            # a keyframe every second so a viewer can join; no lookahead / B-frames (latency)
+            g = max(1, round(self.fps))
+            cmd += ["-g", str(g), "-keyint_min", str(g)]
+            tune = tune or "zerolatency"
+        if tune:
+            cmd += ["-tune", tune]
+        if muxer in ("mp4", "mov"):
+            # fragmented: the header comes first (empty moov) and a fragment closes after every
+            # frame's duration, so the file is playable up to the last frame ffmpeg wrote, however
+            # it ends. (frag_every_frame instead breaks with an audio track: ffmpeg 9 warns
+            # "Packet duration -1024 out of range" and drops 1-2 video frames, measured.)
+            frag_us = max(1, int(1e6 / self.fps))
+            cmd += ["-movflags", "empty_moov+default_base_moof+frag_keyframe", "-frag_duration", str(frag_us)]
+        if not self.live:
+            # hand each packet to the OS at once: otherwise up to 32 KB sit in ffmpeg's buffer and a
+            # killed ffmpeg leaves a file without even its header (measured: a 28-byte file).
+            cmd += ["-flush_packets", "1"]
+        cmd += list(extra_args) + ["-f", muxer, self.target]
+        self.cmd = cmd
+        try:
+            # own session: a Ctrl-C in the terminal reaches Python, which closes ffmpeg in order;
+            # if Python dies, ffmpeg sees EOF on its stdin and finishes the file itself.
+            self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                                          stderr=subprocess.PIPE, start_new_session=True)
+        except OSError as e:
+            raise SinkError(f"can not start ffmpeg for {self.target!r}: {e}") from None
+        self._stderr = collections.deque(maxlen=40)
+        self._err_thread = threading.Thread(target=self._drain_stderr, daemon=True, name="ffmpeg-stderr")
+        self._err_thread.start()
+        self.frames_written = 0
+        self.write_seconds = 0.0  # time spent blocked in write (ffmpeg back-pressure included)
+        self._closed = False
+
+    def _drain_stderr(self):
+        for line in iter(self._proc.stderr.readline, b""):
+            self._stderr.append(line.decode("utf-8", "replace").rstrip())
+
+    def stderr_tail(self) -> str:
+        return " | ".join(self._stderr)
+
+    @property
+    def pid(self) -> int:
+        return self._proc.pid
+
+    def write(self, frame) -> None:
+        if self._closed:
+            raise SinkError(f"sink {self.target!r} is closed")
+        a = as_rgb8(frame, self.width, self.height)
+        t = time.perf_counter()
+        try:
+            self._proc.stdin.write(memoryview(a).cast("B"))
+        except (BrokenPipeError, OSError, ValueError):
+            self._proc.wait(timeout=5)
+            self._err_thread.join(timeout=1)
+            raise SinkError(f"ffmpeg stopped writing {self.target!r} (exit {self._proc.returncode}): "
+                            f"{self.stderr_tail() or 'no message'}") from None
+        self.write_seconds += time.perf_counter() - t
+        self.frames_written += 1
+
+    def close(self, timeout: float = 120.0) -> None:
+        """Finish the file/stream; raises :class:`SinkError` if ffmpeg failed."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            rc = self._proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            rc = self._proc.wait()
+        self._err_thread.join(timeout=1)
+        if rc != 0:
+            raise SinkError(f"ffmpeg failed on {self.target!r} (exit {rc}): {self.stderr_tail() or 'no message'}")
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def probe(path: str) -> dict:
+    """Streams of a media file from ``ffmpeg -i`` (no ffprobe in imageio-ffmpeg):
+    ``{"duration": s or None, "video": [{"codec", "width", "height"}], "audio": [{"codec", "rate"}]}``."""
+    r = subprocess.run([ffmpeg_exe(), "-hide_banner", "-nostdin", "-i", str(path)], capture_output=True, timeout=60)
+    err = r.stderr.decode("utf-8", "replace")
+    out = {"duration": None, "video": [], "audio": []}
+    m = re.search(r"Duration: (\d+):(\d+):(\d+\.\d+)", err)
+    if m:
+        out["duration"] = int(m.group(1)) * 3600 + int(m.group(2)) * 60 + float(m.group(3))
+    for line in err.splitlines():
+        v = re.search(r"Stream #\d+:\d+.*?: Video: (\w+).*?, (\d{2,5})x(\d{2,5})", line)
+        if v:
+            out["video"].append({"codec": v.group(1), "width": int(v.group(2)), "height": int(v.group(3))})
+        a = re.search(r"Stream #\d+:\d+.*?: Audio: (\w+).*?(\d+) Hz", line)
+        if a:
+            out["audio"].append({"codec": a.group(1), "rate": int(a.group(2))})
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# MJPEG preview
+# ---------------------------------------------------------------------------------------
+_PAGE = b"""<!doctype html><html><head><meta charset="utf-8"><title>ferro-art preview</title>
+<style>body{margin:0;background:#111;color:#ccc;font:13px monospace}img{display:block;max-width:100vw;
+max-height:92vh;margin:auto}#s{padding:4px 8px}</style></head><body><img src="/stream.mjpg" alt="stream">
+<div id="s"></div><script>
+setInterval(async()=>{try{const r=await fetch('/stats.json');document.getElementById('s').textContent=
+Object.entries(await r.json()).map(([k,v])=>k+': '+(typeof v=='number'?+v.toFixed(3):v)).join('  ')}catch(e){}},1000);
+</script></body></html>"""
+BOUNDARY = "ferroframe"
+
+
+class MjpegPreview:
+    """Browser preview at http://host:port/ (port 0: ephemeral, see :attr:`url`).
+
+    ``write`` only hands the frame over (a copy and a notify); an encoder thread makes one JPEG
+    per new frame when anyone is watching, and each viewer's thread sends the newest JPEG when
+    it is ready for one, so a slow viewer skips frames instead of slowing anything down.
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0, quality: int = 80):
+        self.quality = int(quality)
+        self._cond = threading.Condition()
+        self._frame = None
+        self._frame_seq = 0
+        self._jpeg = None
+        self._jpeg_seq = 0
+        self._stats_json = b"{}"
+        self._viewers = 0
+        self._stop = False
+        self.frames_in = 0
+        self.frames_encoded = 0
+        preview = self
+
+        class Handler(BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.0"
+
+            def log_message(self, fmt, *args):  # quiet: no line per request on stderr
+                log.debug("preview: " + fmt, *args)
+
+            def do_GET(self):
+                path = self.path.split("?", 1)[0]
+                if path in ("/", "/index.html"):
+                    self._send(200, "text/html; charset=utf-8", _PAGE)
+                elif path == "/stats.json":
+                    self._send(200, "application/json", preview._stats_json)
+                elif path == "/stream.mjpg":
+                    preview._serve_stream(self)
+                else:
+                    self._send(404, "text/plain", b"not found\n")
+
+            def _send(self, code, ctype, body):
+                self.send_response(code)
+                self.send_header("Content-Type", ctype)
+                self.send_header("Content-Length", str(len(body)))
+                self.send_header("Cache-Control", "no-store")
+                self.end_headers()
+                self.wfile.write(body)
+
+        try:
+            self._server = ThreadingHTTPServer((host, int(port)), Handler)
+        except OSError as e:
+            raise SinkError(f"preview server can not bind {host}:{port}: {e.strerror or e}") from None
+        self._server.daemon_threads = True
+        self._http = threading.Thread(target=self._server.serve_forever, kwargs={"poll_interval": 0.2},
+                                      daemon=True, name="mjpeg-http")
+        self._enc = threading.Thread(target=self._encode_loop, daemon=True, name="mjpeg-encode")
+        self._http.start()
+        self._enc.start()
+
+    @property
+    def address(self) -> tuple[str, int]:
+        return self._server.server_address[:2]
+
+    @property
+    def url(self) -> str:
+        h, p = self.address
+        return f"http://{h}:{p}/"
+
+    @property
+    def viewers(self) -> int:
+        with self._cond:
+            return self._viewers
+
+    def write(self, frame) -> None:
+        a = as_rgb8(frame)
+        with self._cond:
+            self._frame = a if a is not frame else a.copy()  # the caller may reuse its buffer
+            self._frame_seq += 1
+            self.frames_in += 1
+            self._cond.notify_all()
+
+    def set_stats(self, stats: dict) -> None:
+        body = json.dumps(stats, default=str).encode()
+        with self._cond:
+            self._stats_json = body
+
+    def _encode_loop(self):
+        import cv2
+
+        done = 0
+        while True:
+            with self._cond:
+                while not self._stop and (self._frame_seq == done or self._viewers == 0):
+                    self._cond.wait(timeout=0.5)
+                if self._stop:
+                    return
+                frame, done = self._frame, self._frame_seq
+            ok, buf = cv2.imencode(".jpg", frame[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.quality])
+            if not ok:  # pragma: no cover - cv2 fails only on empty input
+                continue
+            with self._cond:
+                self._jpeg, self._jpeg_seq = buf.tobytes(), done
+                self.frames_encoded += 1
+                self._cond.notify_all()
+
+    def _serve_stream(self, h):
+        h.send_response(200)
+        h.send_header("Content-Type", f"multipart/x-mixed-replace; boundary={BOUNDARY}")
+        h.send_header("Cache-Control", "no-store")
+        h.end_headers()
+        with self._cond:
+            self._viewers += 1
+            self._cond.notify_all()
+        sent = 0
+        try:
+            while True:
+                with self._cond:
+                    while not self._stop and self._jpeg_seq == sent:
+                        self._cond.wait(timeout=0.5)
+                    if self._stop:
+                        return
+                    jpeg, sent = self._jpeg, self._jpeg_seq
+                h.wfile.write(f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(jpeg)}\r\n\r\n"
+                              .encode() + jpeg + b"\r\n")
+                h.wfile.flush()
+        except (BrokenPipeError, ConnectionResetError, OSError):
+            pass  # the viewer left
+        finally:
+            with self._cond:
+                self._viewers -= 1
+
+    def close(self) -> None:
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        self._server.shutdown()
+        self._server.server_close()
+        self._enc.join(timeout=2)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+# ---------------------------------------------------------------------------------------
+# raw
+# ---------------------------------------------------------------------------------------
+class RawStdoutSink:
+    """Raw rgb24 frames, back to back, to a binary stream (default: stdout)."""
+
+    def __init__(self, width: int, height: int, stream=None):
+        self.width, self.height = int(width), int(height)
+        self.stream = stream if stream is not None else sys.stdout.buffer
+        self.frames_written = 0
+
+    def write(self, frame) -> None:
+        a = as_rgb8(frame, self.width, self.height)
+        try:
+            self.stream.write(memoryview(a).cast("B"))
+        except (BrokenPipeError, OSError) as e:
+            raise SinkError(f"raw output closed: {e}") from None
+        self.frames_written += 1
+
+    def close(self) -> None:
+        try:
+            self.stream.flush()
+        except (BrokenPipeError, OSError, ValueError):
+            pass
+
+
+# ---------------------------------------------------------------------------------------
+# live wrapper
+# ---------------------------------------------------------------------------------------
+class LiveSink:
+    """Non-blocking hand-off to a sink made by ``open_sink()``, written from a background thread.
+
+    ``write`` stores the frame and returns; if the writer has not taken the previous frame yet,
+    that one is dropped (counted in ``drops``): the newest frame always wins. When opening or
+    writing fails, the error is logged, the sink is closed, and it is re-opened after a backoff
+    that doubles from ``backoff`` up to ``max_backoff`` seconds; frames meanwhile are dropped.
+    """
+
+    def __init__(self, open_sink: Callable[[], object], name: str = "sink", backoff: float = 0.5,
+                 max_backoff: float = 10.0):
+        self._open = open_sink
+        self.name = name
+        self.backoff0, self.max_backoff = float(backoff), float(max_backoff)
+        self._cond = threading.Condition()
+        self._pending = None
+        self._stop = False
+        self._sink = None
+        self.frames_in = 0
+        self.frames_written = 0
+        self.drops = 0
+        self.failures = 0
+        self.opens = 0
+        self.last_error = ""
+        self._thread = threading.Thread(target=self._run, daemon=True, name=f"live-{name}")
+        self._thread.start()
+
+    def write(self, frame) -> None:
+        a = as_rgb8(frame)
+        if a is frame:
+            a = a.copy()  # the caller may reuse its buffer once we return
+        with self._cond:
+            if self._pending is not None:
+                self.drops += 1
+            self._pending = a
+            self.frames_in += 1
+            self._cond.notify()
+
+    def stats(self) -> dict:
+        with self._cond:
+            return {"frames_in": self.frames_in, "frames_written": self.frames_written, "drops": self.drops,
+                    "failures": self.failures, "opens": self.opens, "connected": self._sink is not None,
+                    "last_error": self.last_error}
+
+    def _fail(self, what, e):
+        self.failures += 1
+        self.last_error = f"{what}: {e}"
+        log.warning("%s %s failed: %s", self.name, what, e)
+        sink, self._sink = self._sink, None
+        if sink is not None:
+            try:
+                sink.close()
+            except Exception:
+                pass
+
+    def _run(self):
+        delay = 0.0
+        retry_at = 0.0
+        while True:
+            with self._cond:
+                while not self._stop and self._pending is None:
+                    self._cond.wait(timeout=0.5)
+                if self._stop:
+                    break
+                frame, self._pending = self._pending, None
+            if self._sink is None:
+                if time.monotonic() < retry_at:
+                    with self._cond:
+                        self.drops += 1  # endpoint down, backing off
+                    continue
+                try:
+                    self._sink = self._open()
+                    self.opens += 1
+                except Exception as e:
+                    self._fail("open", e)
+                    delay = min(self.max_backoff, max(self.backoff0, 2 * delay))
+                    retry_at = time.monotonic() + delay
+                    with self._cond:
+                        self.drops += 1
+                    continue
+            try:
+                self._sink.write(frame)
+                self.frames_written += 1
+                delay = 0.0
+            except Exception as e:
+                self._fail("write", e)
+                delay = min(self.max_backoff, max(self.backoff0, 2 * delay))
+                retry_at = time.monotonic() + delay
+                with self._cond:
+                    self.drops += 1
+        with self._cond:
+            if self._pending is not None:  # handed over but never written
+                self._pending = None
+                self.drops += 1
+        if self._sink is not None:
+            try:
+                self._sink.close()
+            except Exception as e:
+                log.warning("%s close failed: %s", self.name, e)
+            self._sink = None
+
+    def close(self, timeout: float = 30.0) -> None:
+        """Stop the writer (a frame still pending is dropped and counted) and close the sink."""
+        with self._cond:
+            self._stop = True
+            self._cond.notify()
+        self._thread.join(timeout=timeout)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -1,0 +1,358 @@
+"""Sinks with the real ffmpeg of imageio-ffmpeg, a real HTTP preview and real UDP."""
+import io
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+import wave
+
+import cv2
+import imageio_ffmpeg
+import numpy as np
+import pytest
+
+from ferro_art.io.sinks import FfmpegSink, LiveSink, MjpegPreview, RawStdoutSink, SinkError, ffmpeg_exe, probe
+
+W, H, FPS = 160, 96, 30.0
+
+
+def frame(i, w=W, h=H):
+    """Frame i: left half grey level 8 i mod 256 (identifies the frame after lossy coding), right half green."""
+    a = np.zeros((h, w, 3), np.uint8)
+    a[:, : w // 2] = (8 * i) % 256
+    a[:, w // 2 :, 1] = 200
+    return a
+
+
+def decoded(path):
+    gen = imageio_ffmpeg.read_frames(str(path))
+    meta = next(gen)
+    frames = [np.frombuffer(f, np.uint8).reshape(meta["size"][1], meta["size"][0], 3) for f in gen]
+    return meta, frames
+
+
+def grey_index(f):
+    """Which frame(s) a decoded frame can be: its left-half grey level / 8 (mod 32)."""
+    return int(round(float(f[:, : f.shape[1] // 4].mean()) / 8.0)) % 32
+
+
+def audio_seconds(path):
+    """Duration of the first audio stream, by decoding it to PCM and counting samples."""
+    r = subprocess.run([ffmpeg_exe(), "-v", "error", "-i", str(path), "-map", "0:a:0", "-ac", "1", "-ar", "8000",
+                        "-f", "s16le", "pipe:1"], capture_output=True, check=True, timeout=60)
+    return len(r.stdout) / 2 / 8000
+
+
+def write_tone_wav(path, seconds, rate=22050):
+    t = np.arange(int(seconds * rate)) / rate
+    pcm = (0.3 * np.sin(2 * np.pi * 440 * t) * 32767).astype("<i2")
+    with wave.open(str(path), "wb") as w:
+        w.setnchannels(1)
+        w.setsampwidth(2)
+        w.setframerate(rate)
+        w.writeframes(pcm.tobytes())
+
+
+def test_mp4_has_right_frames_size_and_content(tmp_path):
+    p = tmp_path / "out.mp4"
+    n = 45
+    t = time.perf_counter()
+    with FfmpegSink(str(p), W, H, FPS) as s:
+        for i in range(n):
+            s.write(frame(i))
+    dt = time.perf_counter() - t
+    print(f"FfmpegSink {W}x{H}: {n} frames in {dt:.2f} s incl. start and close")
+    assert imageio_ffmpeg.count_frames_and_secs(str(p))[0] == n
+    meta, frames = decoded(p)
+    assert tuple(meta["size"]) == (W, H) and meta["fps"] == pytest.approx(FPS)
+    assert len(frames) == n
+    assert [grey_index(f) for f in frames] == [i % 32 for i in range(n)]  # order kept, none lost
+    assert abs(int(frames[0][:, -1, 1].mean()) - 200) < 6  # yuv420p round trip of pure green: a few levels
+    info = probe(p)
+    assert info["video"] == [{"codec": "h264", "width": W, "height": H}] and info["audio"] == []
+    # floats in 0..1 are accepted; wrong sizes are refused before reaching ffmpeg
+    with FfmpegSink(str(tmp_path / "f.ts"), W, H, FPS) as s:
+        s.write(frame(3).astype(np.float32) / 255.0)
+        with pytest.raises(ValueError, match="expects 160x96"):
+            s.write(np.zeros((H + 2, W, 3), np.uint8))
+    assert imageio_ffmpeg.count_frames_and_secs(str(tmp_path / "f.ts"))[0] == 1
+
+
+WRITER = """
+import os, signal, sys, numpy as np
+sys.path.insert(0, {root!r})
+from ferro_art.io.sinks import FfmpegSink
+sys.path.insert(0, {tests!r})
+from test_sinks import frame, W, H, FPS
+s = FfmpegSink({path!r}, W, H, FPS)
+for i in range({n}):
+    s.write(frame(i))
+print(s.pid, flush=True)
+if {kill_self}:
+    os.kill(os.getpid(), signal.SIGKILL)  # no close(): ffmpeg sees EOF on its stdin
+sys.stdin.readline()  # wait to be killed
+"""
+
+
+def _writer(tmp_path, n, kill_self):
+    p = tmp_path / ("self.mp4" if kill_self else "ffmpeg.mp4")
+    code = WRITER.format(root=os.getcwd(), tests=os.path.dirname(__file__), path=str(p), n=n, kill_self=kill_self)
+    proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    ffmpeg_pid = int(proc.stdout.readline())
+    return proc, ffmpeg_pid, p
+
+
+def _wait_gone(pid, timeout=20):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"process {pid} still running")
+
+
+def test_killed_writer_leaves_a_playable_file_with_every_frame(tmp_path):
+    n = 40
+    proc, ffmpeg_pid, p = _writer(tmp_path, n, kill_self=True)
+    assert proc.wait(timeout=30) == -signal.SIGKILL
+    _wait_gone(ffmpeg_pid)  # ffmpeg finished the file by itself
+    assert imageio_ffmpeg.count_frames_and_secs(str(p))[0] == n
+
+
+def test_killed_ffmpeg_leaves_a_playable_prefix(tmp_path):
+    n = 60
+    proc, ffmpeg_pid, p = _writer(tmp_path, n, kill_self=False)
+    last, t0 = -1, time.monotonic()
+    while time.monotonic() - t0 < 10:  # let ffmpeg encode what it has, then kill it mid-stream
+        time.sleep(0.3)
+        size = os.path.getsize(p)
+        if size == last:
+            break
+        last = size
+    os.kill(ffmpeg_pid, signal.SIGKILL)
+    proc.kill()
+    proc.wait(timeout=10)
+    _, frames = decoded(p)
+    # x264 keeps up to lookahead + B-frames + threads frames (18 at veryfast, measured); allow 30
+    assert n - 30 <= len(frames) < n, len(frames)
+    assert [grey_index(f) for f in frames] == [i % 32 for i in range(len(frames))]
+
+
+def test_mp4_with_audio_track_has_both_streams(tmp_path):
+    wav = tmp_path / "a.wav"
+    write_tone_wav(wav, 3.0)  # longer than the video: -shortest cuts it
+    p = tmp_path / "av.mp4"
+    n = 60  # 2.0 s at 30 fps
+    with FfmpegSink(str(p), W, H, FPS, audio=str(wav), duration=n / FPS) as s:
+        for i in range(n):
+            s.write(frame(i))
+    info = probe(p)
+    assert len(info["video"]) == 1 and len(info["audio"]) == 1 and info["audio"][0]["codec"] == "aac"
+    assert imageio_ffmpeg.count_frames_and_secs(str(p))[0] == n
+    # AAC codes 1024-sample blocks (46 ms at 22.05 kHz) after a priming block, and a fragmented
+    # MP4 has no edit list to hide them: the audio ends within 2 blocks (0.1 s) of 2 s
+    assert audio_seconds(p) == pytest.approx(n / FPS, abs=0.1)
+    # without a duration, -shortest ends the file; ffmpeg may drop the last 1-2 video frames there
+    p2 = tmp_path / "short.mp4"
+    with FfmpegSink(str(p2), W, H, FPS, audio=str(wav)) as s:
+        for i in range(n):
+            s.write(frame(i))
+    assert n - 3 <= imageio_ffmpeg.count_frames_and_secs(str(p2))[0] <= n
+    assert audio_seconds(p2) == pytest.approx(n / FPS, abs=0.1)
+    with pytest.raises(SinkError, match="nope.wav"):
+        FfmpegSink(str(tmp_path / "x.mp4"), W, H, FPS, audio=str(tmp_path / "nope.wav"))
+
+
+def test_udp_stream_is_mpegts():
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(5.0)
+    port = rx.getsockname()[1]
+    try:
+        s = FfmpegSink(f"udp://127.0.0.1:{port}?pkt_size=1316", W, H, FPS)
+        for i in range(15):
+            s.write(frame(i))
+        s.close()
+        data = b""
+        while len(data) < 20 * 188:
+            data += rx.recv(65536)
+    finally:
+        rx.close()
+    # MPEG-TS: 188-byte packets, each starting with the sync byte 0x47
+    assert len(data) % 188 == 0 and all(data[k] == 0x47 for k in range(0, len(data), 188))
+
+
+def test_bad_targets_are_clear_errors(tmp_path):
+    with pytest.raises(ValueError, match="unsupported output file type '.gif'"):
+        FfmpegSink(str(tmp_path / "x.gif"), W, H, FPS)
+    with pytest.raises(ValueError, match="even"):
+        FfmpegSink(str(tmp_path / "x.mp4"), 161, H, FPS)
+    with pytest.raises(SinkError, match="does not exist"):
+        FfmpegSink(str(tmp_path / "no" / "x.mp4"), W, H, FPS)
+    s = FfmpegSink("rtmp://127.0.0.1:1/live/none", W, H, FPS)  # nobody listens: ffmpeg exits
+    with pytest.raises(SinkError, match="ffmpeg"):
+        for i in range(200):
+            s.write(frame(i))
+            time.sleep(0.01)
+        s.close()
+
+
+def _read_mjpeg(url, n, out, errors):
+    try:
+        with urllib.request.urlopen(url, timeout=10) as r:
+            assert r.headers["Content-Type"].startswith("multipart/x-mixed-replace")
+            frames = []
+            while len(frames) < n:
+                line = r.readline()
+                if line.lower().startswith(b"content-length:"):
+                    size = int(line.split(b":")[1])
+                    r.readline()
+                    frames.append(r.read(size))
+            out.extend(frames)
+    except Exception as e:  # reported by the test thread
+        errors.append(e)
+
+
+def test_mjpeg_preview_two_viewers_and_stats():
+    w, h = 320, 240
+    noise = np.random.default_rng(0).integers(0, 256, (40, w, 3), np.uint8)  # ~100 KB JPEGs: fills buffers
+
+    def big(i):
+        f = frame(i, w, h)
+        f[-40:] = noise
+        return f
+
+    with MjpegPreview(port=0) as pv:
+        stop = threading.Event()
+        write_times = []
+
+        def produce():
+            i = 0
+            while not stop.is_set():
+                f = big(i)
+                t = time.perf_counter()
+                pv.write(f)
+                write_times.append(time.perf_counter() - t)
+                i += 1
+                time.sleep(0.01)
+
+        # a viewer that connects and never reads: its socket fills up and its handler thread
+        # blocks; that must slow neither the producer nor the other viewers
+        lazy = socket.create_connection(pv.address)
+        lazy.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        lazy.sendall(b"GET /stream.mjpg HTTP/1.0\r\n\r\n")
+        prod = threading.Thread(target=produce)
+        prod.start()
+        time.sleep(1.0)
+        outs, errors = [[], []], []
+        readers = [threading.Thread(target=_read_mjpeg, args=(pv.url + "stream.mjpg", 3, o, errors)) for o in outs]
+        for r in readers:
+            r.start()
+        for r in readers:
+            r.join(timeout=20)
+        pv.set_stats({"fps": 29.97, "frame": 12, "drops": 0})
+        stats = urllib.request.urlopen(pv.url + "stats.json", timeout=5).read()
+        page = urllib.request.urlopen(pv.url, timeout=5).read()
+        viewers = pv.viewers
+        stop.set()
+        prod.join()
+        lazy.close()
+        encoded = pv.frames_encoded
+    assert not errors, errors
+    assert viewers >= 1  # the lazy one is still connected (blocked)
+    for o in outs:
+        assert len(o) == 3
+        imgs = [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in o]
+        assert all(im.shape == (h, w, 3) for im in imgs)
+        assert abs(int(imgs[0][:100, -1, 1].mean()) - 200) < 8  # green right half survives JPEG (BGR order)
+        assert len({grey_index(im[:100, :, ::-1]) for im in imgs}) >= 2  # live: frames change
+    assert b'"fps": 29.97' in stats and b"/stream.mjpg" in page
+    print(f"MjpegPreview.write {w}x{h}: max {max(write_times) * 1e3:.2f} ms over {len(write_times)} frames, "
+          f"{encoded} JPEGs encoded")
+    assert len(write_times) > 50 and max(write_times) < 0.05  # a copy and a notify; blocked would be seconds
+
+
+class SlowSink:
+    def __init__(self, delay):
+        self.delay, self.frames = delay, []
+
+    def write(self, f):
+        time.sleep(self.delay)
+        self.frames.append(int(f[0, 0, 0]))  # the tests send np.full((2, 2, 3), i)
+
+    def close(self):
+        pass
+
+
+def test_live_sink_latest_frame_wins_and_never_blocks():
+    slow = SlowSink(0.05)
+    live = LiveSink(lambda: slow, name="slow")
+    times = []
+    for i in range(60):
+        t = time.perf_counter()
+        live.write(np.full((2, 2, 3), i, np.uint8))
+        times.append(time.perf_counter() - t)
+        time.sleep(0.005)
+    time.sleep(0.2)
+    live.close()
+    st = live.stats()
+    assert st["frames_in"] == 60 and st["drops"] > 20  # the sink takes 1 in ~10
+    assert st["frames_written"] == len(slow.frames) and st["frames_written"] + st["drops"] == 60
+    assert slow.frames == sorted(slow.frames) and slow.frames[-1] == 59  # newest frame wins
+    assert max(times) < 0.02
+
+
+def test_live_sink_retries_a_failing_endpoint_with_backoff():
+    attempts = []
+    sink = SlowSink(0.0)
+
+    def flaky():
+        attempts.append(time.monotonic())
+        if len(attempts) <= 3:
+            raise ConnectionRefusedError("endpoint down")
+        return sink
+
+    live = LiveSink(flaky, name="flaky", backoff=0.1, max_backoff=0.4)
+    t_end = time.monotonic() + 1.5
+    i = 0
+    while time.monotonic() < t_end:
+        live.write(np.full((2, 2, 3), i % 256, np.uint8))
+        i += 1
+        time.sleep(0.01)
+    live.close()
+    st = live.stats()
+    gaps = np.diff(attempts[:4])
+    assert st["failures"] == 3 and st["opens"] == 1 and "endpoint down" in st["last_error"]
+    assert np.all(gaps >= [0.1, 0.2, 0.4]) and np.all(gaps < [0.3, 0.4, 0.6])  # doubling, capped
+    assert st["frames_written"] > 20 and st["frames_written"] + st["drops"] == st["frames_in"] == i
+
+
+def test_live_sink_survives_a_real_dead_rtmp_endpoint():
+    live = LiveSink(lambda: FfmpegSink("rtmp://127.0.0.1:1/live/x", W, H, FPS), name="rtmp", backoff=0.1,
+                    max_backoff=0.2)
+    times = []
+    t_end = time.monotonic() + 2.0
+    while time.monotonic() < t_end:
+        t = time.perf_counter()
+        live.write(frame(0))
+        times.append(time.perf_counter() - t)
+        time.sleep(0.01)
+    live.close()
+    st = live.stats()
+    assert st["failures"] >= 2 and not st["connected"], st
+    assert max(times) < 0.02
+
+
+def test_raw_sink_writes_bytes_in_order():
+    buf = io.BytesIO()
+    s = RawStdoutSink(W, H, stream=buf)
+    for i in range(3):
+        s.write(frame(i))
+    s.close()
+    assert buf.getvalue() == b"".join(frame(i).tobytes() for i in range(3))

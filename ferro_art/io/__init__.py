@@ -1,0 +1,5 @@
+"""The I/O edges: ``osc`` (live control in), ``audio`` (audio-reactive input), ``sinks`` (frames out).
+
+Inputs only write :class:`ferro_art.controls.Controls`; sinks only take RGB frames. Nothing here
+imports Taichi or the engine.
+"""

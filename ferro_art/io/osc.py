@@ -257,13 +257,17 @@ class OscServer:
     def start(self) -> "OscServer":
         if self._thread is not None:
             return self
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            family, _, _, _, addr = socket.getaddrinfo(self._host, self._port, type=socket.SOCK_DGRAM)[0]
+            sock = socket.socket(family, socket.SOCK_DGRAM)
+        except OSError as e:
+            raise OSError(f"OSC server can not bind {self._host}:{self._port}: {e.strerror or e}") from None
         try:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
         except OSError:  # pragma: no cover - some kernels refuse; the default still works
             pass
         try:
-            sock.bind((self._host, self._port))
+            sock.bind(addr)
         except OSError as e:
             sock.close()
             raise OSError(f"OSC server can not bind {self._host}:{self._port}: {e.strerror or e}") from None
@@ -279,10 +283,11 @@ class OscServer:
     def stop(self) -> None:
         self._stop.set()
         if self._thread is not None:
-            try:
-                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-                    host, port = self.address
-                    s.sendto(b"", ("127.0.0.1" if host in ("0.0.0.0", "") else host, port))
+            try:  # wake the blocking recv with an empty datagram to our own port
+                host, port = self.address
+                wake = {"0.0.0.0": "127.0.0.1", "::": "::1"}.get(host, host)
+                with socket.socket(self._sock.family, socket.SOCK_DGRAM) as s:
+                    s.sendto(b"", (wake, port))
             except OSError:
                 pass
             self._thread.join(timeout=2.0)

@@ -210,9 +210,8 @@ def test_malformed_packets_are_counted_and_never_stop_input(server):
 FLOOD = 20_000
 
 
-def _flood_in_subprocess(port, paced):
+def _flood_in_subprocess(port):
     # A separate process, as a real controller is: same-process senders fight the server for the GIL.
-    pace = "    if k % 500 == 499: time.sleep(0.005)\n" if paced else ""
     code = (
         "import socket, struct, time\n"
         f"good = {msg('/ferro/magnet/1/strength', 0.75)!r}\n"
@@ -221,8 +220,7 @@ def _flood_in_subprocess(port, paced):
         "t = time.perf_counter()\n"
         f"for k in range({FLOOD}):\n"
         f"    s.sendto(bad if k % 10 == 0 else good, ('127.0.0.1', {port}))\n"
-        + pace
-        + "print(time.perf_counter() - t)\n"
+        "print(time.perf_counter() - t)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
     return float(out.stdout)
@@ -238,29 +236,40 @@ def _wait_quiet(srv):
     return srv.counters()
 
 
-def test_flood_paced_is_lossless_and_unpaced_survives(server):
+def test_flood_in_bursts_that_fit_the_buffer_is_lossless(server):
+    """20,000 packets in bursts of 2,000 (a burst fits the receive buffer: ~9,000 small datagrams
+    measured), the next burst once the server has counted the last: nothing may be lost, whatever
+    the load on the machine."""
     srv, controls = server
+    good, bad = msg("/ferro/magnet/1/strength", 0.75), msg("/ferro/magnet/1/strength", math.nan)
     t0 = time.perf_counter()
-    send_s = _flood_in_subprocess(srv.port, paced=True)
-    c = _wait_quiet(srv)
-    # 500-packet bursts every 5 ms (~100k packets/s peak) fit the 8 MB receive buffer
-    assert c["received"] == FLOOD, c
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for burst in range(FLOOD // 2000):
+            for k in range(2000):
+                s.sendto(bad if k % 10 == 0 else good, srv.address)
+            assert wait_for(lambda: srv.counters()["received"] == (burst + 1) * 2000, timeout=10), srv.counters()
+    dt = time.perf_counter() - t0
+    c = srv.counters()
+    assert c["received"] == FLOOD and c["accepted"] == FLOOD - FLOOD // 10
     assert c["rejected"] == FLOOD // 10 and c["rejected_by_reason"] == {"non_finite": FLOOD // 10}
-    assert c["accepted"] + c["rejected"] == c["received"]
-    print(f"paced flood: {FLOOD} packets sent in {send_s:.3f} s, all received")
-
-    # unpaced: the sender outruns any Python receiver; the kernel drops, the server goes on
-    send_s = _flood_in_subprocess(srv.port, paced=False)
-    c2 = _wait_quiet(srv)
-    got = c2["received"] - c["received"]
-    print(f"unpaced flood: {FLOOD} sent in {send_s:.3f} s ({FLOOD / send_s:.0f}/s), {got} received")
-    assert 0.25 * FLOOD <= got <= FLOOD  # python-osc 1.10's server kept 640 (3 %) here
-    assert c2["accepted"] + c2["rejected"] == c2["received"]
     assert controls.snapshot()[1]["strength"] == 2.0  # 0.75 of [-4, 4]
+    print(f"burst flood: {FLOOD} packets received in {dt:.2f} s ({FLOOD / dt:.0f}/s, sender in-process)")
+
+
+def test_unpaced_flood_from_another_process_survives(server):
+    srv, controls = server
+    send_s = _flood_in_subprocess(srv.port)
+    c = _wait_quiet(srv)
+    got = c["received"]
+    print(f"unpaced flood: {FLOOD} sent in {send_s:.3f} s ({FLOOD / send_s:.0f}/s), {got} received")
+    # the sender outruns any Python receiver and the kernel drops the excess; the buffer alone
+    # holds ~9,000 (45 %), so 25 % holds on a loaded machine. python-osc 1.10 kept 640 (3 %).
+    assert 0.25 * FLOOD <= got <= FLOOD
+    assert c["accepted"] + c["rejected"] == c["received"]
+    assert set(c["rejected_by_reason"]) <= {"non_finite"}
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.sendto(msg("/ferro/magnet/1/strength", 0.0), srv.address)
-    assert wait_for(lambda: controls.snapshot()[1]["strength"] == -4.0)
-    print(f"total flood test {time.perf_counter() - t0:.2f} s")
+    assert wait_for(lambda: controls.snapshot()[1]["strength"] == -4.0)  # still listening
 
 
 def test_handler_throughput():

@@ -157,6 +157,8 @@ def malformed_batch():
         (msg("/ferro/magnet/0/strength"), "arity"),  # argument-less with ','
         (msg("/ferro/pause"), "arity"),
         (msg("/ferro/magnet/0/strength", "loud"), "bad_type"),
+        (addr + osc_str(b",t") + struct.pack(">Q", 1 << 32), "bad_type"),  # a timetag is no number
+        (addr + osc_str(b",b") + struct.pack(">i", 3) + b"abc\x00", "bad_type"),  # nor is a blob
         (msg("/ferro/preset", 3), "bad_type"),
         (msg("/ferro/preset", ""), "bad_value"),
         (msg("/ferro/magnet/0/direction", 0.0, 0.0, 0.0), "bad_value"),

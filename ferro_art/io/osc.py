@@ -71,7 +71,17 @@ class OscReject(Exception):
 _BUNDLE = b"#bundle\x00"
 _FIXED = {"i": (4, ">i"), "f": (4, ">f"), "d": (8, ">d"), "h": (8, ">q"), "t": (8, ">Q"),
           "c": (4, ">I"), "r": (4, ">I"), "m": (4, ">I")}
+_NUMERIC = "ifdh"
 _NO_DATA = {"T": True, "F": False, "N": None, "I": math.inf}
+
+
+@dataclass(frozen=True)
+class OscValue:
+    """An argument that is not a plain number or string: timetag 't', char 'c', colour 'r',
+    MIDI 'm' (kept apart so that no handler mistakes it for a number)."""
+
+    tag: str
+    value: int
 
 
 def _read_string(data: bytes, i: int, what: str) -> tuple[bytes, int]:
@@ -111,7 +121,8 @@ def parse_message(data: bytes) -> tuple[str, tuple, str]:
             size, fmt = _FIXED[tag]
             if i + size > n:
                 raise OscReject("malformed", f"argument '{tag}' truncated")
-            args.append(struct.unpack_from(fmt, data, i)[0])
+            v = struct.unpack_from(fmt, data, i)[0]
+            args.append(v if tag in _NUMERIC else OscValue(tag, v))
             i += size
         elif tag in ("s", "S"):
             raw, i = _read_string(data, i, "string argument")

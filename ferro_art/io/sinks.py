@@ -145,8 +145,9 @@ class FfmpegSink:
         try:
             # own session: a Ctrl-C in the terminal reaches Python, which closes ffmpeg in order;
             # if Python dies, ffmpeg sees EOF on its stdin and finishes the file itself.
+            # unbuffered stdin: a frame is in the pipe when write() returns, none half in a buffer
             self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
-                                          stderr=subprocess.PIPE, start_new_session=True)
+                                          stderr=subprocess.PIPE, start_new_session=True, bufsize=0)
         except OSError as e:
             raise SinkError(f"can not start ffmpeg for {self.target!r}: {e}") from None
         self._stderr = collections.deque(maxlen=40)
@@ -172,10 +173,16 @@ class FfmpegSink:
             raise SinkError(f"sink {self.target!r} is closed")
         a = as_rgb8(frame, self.width, self.height)
         t = time.perf_counter()
+        mv = memoryview(a).cast("B")
         try:
-            self._proc.stdin.write(memoryview(a).cast("B"))
+            while mv:  # a raw pipe write may be partial (e.g. interrupted by a signal)
+                mv = mv[self._proc.stdin.write(mv):]
         except (BrokenPipeError, OSError, ValueError):
-            self._proc.wait(timeout=5)
+            try:
+                self._proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
             self._err_thread.join(timeout=1)
             raise SinkError(f"ffmpeg stopped writing {self.target!r} (exit {self._proc.returncode}): "
                             f"{self.stderr_tail() or 'no message'}") from None
@@ -263,6 +270,7 @@ class MjpegPreview:
 
         class Handler(BaseHTTPRequestHandler):
             protocol_version = "HTTP/1.0"
+            timeout = 10  # a viewer that stops reading for 10 s is dropped (its send times out)
 
             def log_message(self, fmt, *args):  # quiet: no line per request on stderr
                 log.debug("preview: " + fmt, *args)

@@ -173,3 +173,33 @@ def test_fields_finite_at_the_sources(magnet_set):
     h = mg.bar_field(pn + [0, 0, 0.5 * c], BAR.position, BAR.direction, BAR.strength, BAR.length, c)
     south = mg.charge_field(pn + [0, 0, 0.5 * c], pn - [0, 0, BAR.length], -BAR.strength, c)
     assert h[0] - south[0] == pytest.approx([0, 0, BAR.strength * 0.5 * c / (4 * math.pi * c**3)], rel=1e-12)
+
+
+def test_h_external_callable_from_another_kernel(magnet_set):
+    # the SPH engine calls magnets.h_external / grad_h_external from its own data-oriented
+    # kernels; the values must be those of the numpy closed form
+    import taichi as ti
+
+    @ti.data_oriented
+    class User:
+        def __init__(self, mags, n):
+            self.mags = mags
+            self.x = ti.Vector.field(3, ti.f32, shape=n)
+            self.h = ti.Vector.field(3, ti.f32, shape=n)
+            self.div = ti.field(ti.f32, shape=n)
+
+        @ti.kernel
+        def run(self):
+            for p in self.x:
+                self.h[p] = self.mags.h_external(self.x[p])
+                g = self.mags.grad_h_external(self.x[p])
+                self.div[p] = g[0, 0] + g[1, 1] + g[2, 2]
+
+    x = _shell_points(16, 0.03, 0.05, seed=7)
+    magnet_set.update([BAR, DIPOLE])
+    u = User(magnet_set, len(x))
+    u.x.from_numpy(x.astype(np.float32))
+    u.run()
+    assert _rel(u.h.to_numpy(), mg.external_field([BAR, DIPOLE], x)).max() < 1e-4
+    scale = np.linalg.norm(mg.external_field_gradient([BAR, DIPOLE], x), axis=(1, 2))
+    assert (np.abs(u.div.to_numpy()) / scale).max() < 1e-4

@@ -41,9 +41,10 @@ The hot loop
 ------------
 ``MagnetizationSolver._product`` computes ``P_j = sum_i T~(x_j - x_i) m~_i`` for all targets:
 outer parallel loop over targets (one per thread on CUDA, blocks of targets per core on CPU),
-inner loop over sources in tiles with float32 partial sums held in registers (no atomics);
-positions and moments are struct-of-arrays float32 ``(3, n)`` fields, so the inner loop loads
-contiguous rows that LLVM vectorises on the CPU. Positions are in units of the spacing and the
+inner loop over sources in tiles of ``TILE`` with float32 partial sums held in registers (no
+atomics; the per-tile partial sums bound the float32 rounding); positions and moments are
+struct-of-arrays: six 1D float32 fields, so the inner loop makes contiguous loads that LLVM
+vectorises on the CPU (8 lanes; measured 2x slower with a 2D ``(3, n)`` field). Positions are in units of the spacing and the
 ``V chi / (4 pi s^3)`` factor is folded into the moments, so the loop is unit free. The i = j
 term is not branched away: with r clamped to s it is exactly ``-m_j / s^3`` and is added back
 after the loop. Flops per pair (FMA = 2, rsqrt = 1): 3 (difference) + 5 (r^2) + 1 (clamp)
@@ -78,17 +79,17 @@ def dipole_tensor(r, smoothing):
     return t / FOUR_PI
 
 
-def dipole_sum_numpy(positions, moments, smoothing, cutoff=None, targets=None, chunk=256):
+def dipole_sum_numpy(positions, moments, smoothing, cutoff=None, targets=None, chunk=256, dtype=np.float64):
     """``sum_{i != j} T(x_j - x_i) m_i`` (N,3) for targets j (all by default), vectorised in chunks.
 
-    The reference the Taichi product is tested and benchmarked against (float64, memory
-    bounded by ``chunk * N`` pairs at a time).
+    The reference the Taichi product is tested and benchmarked against (float64 by default;
+    memory bounded by ``chunk * N`` pairs at a time).
     """
-    x = np.asarray(positions, float)
-    m = np.asarray(moments, float)
+    x = np.asarray(positions, dtype)
+    m = np.asarray(moments, dtype)
     idx = np.arange(len(x)) if targets is None else np.asarray(targets)
-    out = np.empty((len(idx), 3))
-    s2 = smoothing * smoothing
+    out = np.empty((len(idx), 3), dtype)
+    s2 = dtype(smoothing * smoothing)
     for a in range(0, len(idx), chunk):
         tj = idx[a : a + chunk]
         r = x[tj, None, :] - x[None, :, :]  # (c, N, 3)
@@ -100,7 +101,7 @@ def dipole_sum_numpy(positions, moments, smoothing, cutoff=None, targets=None, c
             inv3[r2 >= cutoff * cutoff] = 0.0
         mr = np.einsum("cnk,nk->cn", r, m)
         w = 3.0 * mr * inv3 / d2
-        out[a : a + chunk] = (np.einsum("cn,cnk->ck", w, r) - inv3 @ m) / FOUR_PI
+        out[a : a + chunk] = (np.einsum("cn,cnk->ck", w, r) - inv3 @ m) * dtype(1.0 / FOUR_PI)
     return out
 
 
@@ -238,11 +239,14 @@ class MagnetizationSolver:
         n = self.n_max
         self.H = ti.Vector.field(3, ti.f32, shape=n)
         self.M = ti.Vector.field(3, ti.f32, shape=n)
-        # struct-of-arrays staging for the hot loop (positions / spacing, folded moments, output)
-        self.pos = ti.field(ti.f32, shape=(3, n))
-        self.mom = ti.field(ti.f32, shape=(3, n))
-        self.out = ti.field(ti.f32, shape=(3, n))
-        self._mom_np = np.zeros((3, n), np.float32)
+        # struct-of-arrays staging for the hot loop: positions / spacing and folded moments as
+        # separate 1D float32 fields (a (3, n) field doubles the loop's cost: its index math
+        # defeats LLVM's vectoriser)
+        self.px, self.py, self.pz = (ti.field(ti.f32, shape=n) for _ in range(3))
+        self.mx, self.my, self.mz = (ti.field(ti.f32, shape=n) for _ in range(3))
+        self.h_in = ti.Vector.field(3, ti.f32, shape=n)  # H iterate from numpy
+        self.P = ti.Vector.field(3, ti.f32, shape=n)  # product out
+        self._h_np = np.zeros((n, 3), np.float32)
         self._x_in = None  # vec3 staging fields for the numpy API, made on first use
         self._h_in = None
         self._h_prev = None
@@ -253,19 +257,27 @@ class MagnetizationSolver:
     @ti.kernel
     def _load_positions(self, x_field: ti.template(), n: ti.i32, inv_s: ti.f32):
         for i in range(n):
-            for c in ti.static(range(3)):
-                self.pos[c, i] = x_field[i][c] * inv_s
+            self.px[i] = x_field[i][0] * inv_s
+            self.py[i] = x_field[i][1] * inv_s
+            self.pz[i] = x_field[i][2] * inv_s
+
+    @ti.kernel
+    def _load_moments(self, n: ti.i32, coef: ti.f32):
+        for i in range(n):
+            self.mx[i] = coef * self.h_in[i][0]
+            self.my[i] = coef * self.h_in[i][1]
+            self.mz[i] = coef * self.h_in[i][2]
 
     @ti.kernel
     def _product(self, n: ti.i32, rc2: ti.f32, cut2: ti.f32, use_cut: ti.template()):
-        """out[:, j] = sum_{i != j} T~(x_j - x_i) m~_i; T~ = 3 r r^T/d^5 - I/d^3, d = max(r, rc)."""
+        """P[j] = sum_{i != j} T~(x_j - x_i) m~_i; T~ = 3 r r^T/d^5 - I/d^3, d = max(r, rc)."""
         irc3 = 1.0 / (rc2 * ti.sqrt(rc2))
         ntiles = (n + TILE - 1) // TILE
         ti.loop_config(block_dim=128)
         for j in range(n):
-            xj = self.pos[0, j]
-            yj = self.pos[1, j]
-            zj = self.pos[2, j]
+            xj = self.px[j]
+            yj = self.py[j]
+            zj = self.pz[j]
             ax = 0.0
             ay = 0.0
             az = 0.0
@@ -274,12 +286,12 @@ class MagnetizationSolver:
                 by = 0.0
                 bz = 0.0
                 for i in range(t * TILE, ti.min((t + 1) * TILE, n)):
-                    dx = xj - self.pos[0, i]
-                    dy = yj - self.pos[1, i]
-                    dz = zj - self.pos[2, i]
-                    mx = self.mom[0, i]
-                    my = self.mom[1, i]
-                    mz = self.mom[2, i]
+                    dx = xj - self.px[i]
+                    dy = yj - self.py[i]
+                    dz = zj - self.pz[i]
+                    mx = self.mx[i]
+                    my = self.my[i]
+                    mz = self.mz[i]
                     r2 = dx * dx + dy * dy + dz * dz
                     d2 = ti.max(r2, rc2)
                     ir = ti.rsqrt(d2)
@@ -295,9 +307,7 @@ class MagnetizationSolver:
                 ay += by
                 az += bz
             # the i = j term above is T~(0) m_j = -m_j / rc^3: remove it
-            self.out[0, j] = ax + self.mom[0, j] * irc3
-            self.out[1, j] = ay + self.mom[1, j] * irc3
-            self.out[2, j] = az + self.mom[2, j] * irc3
+            self.P[j] = ti.Vector([ax + self.mx[j] * irc3, ay + self.my[j] * irc3, az + self.mz[j] * irc3])
 
     @ti.kernel
     def _store(self, n: ti.i32, h: ti.types.ndarray(), chi: ti.f32):
@@ -321,12 +331,13 @@ class MagnetizationSolver:
     def dipole_sum(self, h, use_cut=False):
         """``sum_{i != j} chi V T(x_j - x_i) H_i`` (n,3) for the positions of the last setup."""
         n = self._n
-        self._mom_np[:, :n] = (self._coef * np.asarray(h, float).reshape(n, 3)).T
-        self._mom_np[:, n:] = 0.0
-        self.mom.from_numpy(self._mom_np)
+        self._h_np[:n] = np.asarray(h, float).reshape(n, 3)
+        self._h_np[n:] = 0.0
+        self.h_in.from_numpy(self._h_np)
+        self._load_moments(n, self._coef)
         self._product(n, self._rc2, self._cut2, bool(use_cut))
         # T~(r/s) m~ = 4 pi s^3 T(r) (V chi / (4 pi s^3)) H = chi V T(r) H: already in A/m
-        return self.out.to_numpy()[:, :n].T.astype(float)
+        return self.P.to_numpy()[:n].astype(float)
 
     def apply(self, h, use_cut=False):
         """``A H`` (flat) of (*)."""

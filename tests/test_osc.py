@@ -324,3 +324,39 @@ def test_ranges_from_scene_and_position_z_override():
     assert ov == {0: {"strength": 1.0, "position": (0.05, 0.05, -0.04)}}
     st = magnet_states([mag], 0.0, ov)[0]
     assert st.position == (0.05, 0.05, -0.04) and st.strength == 1.0
+
+
+def test_controls_threadsafe_sequence_and_validation():
+    import threading
+
+    controls = Controls()
+    n, writers = 2000, 4
+    snaps = []
+
+    def write(j):
+        for k in range(n):
+            controls.set_magnet(j, strength=float(k), position=(k, 0.0, 0.0))
+
+    def read():
+        for _ in range(200):
+            snaps.append(controls.snapshot())
+
+    threads = [threading.Thread(target=write, args=(j,)) for j in range(writers)] + [threading.Thread(target=read)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    seq, _ = controls.last_change()
+    assert seq == n * writers  # every change counted once: no lost update
+    assert controls.snapshot() == {j: {"strength": n - 1.0, "position": (n - 1.0, 0.0, 0.0)} for j in range(writers)}
+    # a snapshot is a copy: changing it does not change the store
+    snaps[-1].setdefault(0, {})["strength"] = -1.0
+    assert controls.snapshot()[0]["strength"] == n - 1.0
+    for bad in ({"strength": math.nan}, {"position": (0.0, 1.0)}, {"colour": 1}):
+        with pytest.raises(ValueError):
+            controls.set_magnet(0, **bad)
+    with pytest.raises(ValueError):
+        controls.set_magnet(-1, on=True)
+    assert controls.last_change()[0] == seq  # refused changes do not count
+    controls.clear_magnet(0)
+    assert 0 not in controls.snapshot() and controls.last_change()[0] == seq + 1

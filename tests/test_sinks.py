@@ -100,7 +100,8 @@ sys.stdin.readline()  # wait to be killed
 
 def _writer(tmp_path, n, kill_self):
     p = tmp_path / ("self.mp4" if kill_self else "ffmpeg.mp4")
-    code = WRITER.format(root=os.getcwd(), tests=os.path.dirname(__file__), path=str(p), n=n, kill_self=kill_self)
+    tests = os.path.dirname(os.path.abspath(__file__))
+    code = WRITER.format(root=os.path.dirname(tests), tests=tests, path=str(p), n=n, kill_self=kill_self)
     proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     ffmpeg_pid = int(proc.stdout.readline())
     return proc, ffmpeg_pid, p

@@ -28,7 +28,6 @@ release)`` (1/e at t = release). Times below one frame period act as (nearly) in
 from __future__ import annotations
 
 import math
-import os
 import re
 import subprocess
 import time
@@ -36,6 +35,8 @@ import wave
 from pathlib import Path
 
 import numpy as np
+
+from ferro_art.io import ffmpeg_exe
 
 BANDS = {"low": (20.0, 250.0), "mid": (250.0, 2000.0), "high": (2000.0, 16000.0)}
 FEATURES = ("rms", "envelope", "low", "mid", "high", "onset")
@@ -81,12 +82,6 @@ def _decode_wav(p: Path):
     if len(x) == 0:
         raise AudioError(f"audio file {str(p)!r} holds no samples")
     return np.ascontiguousarray(x, np.float32), int(rate)
-
-
-def ffmpeg_exe() -> str:
-    import imageio_ffmpeg
-
-    return imageio_ffmpeg.get_ffmpeg_exe()
 
 
 def _decode_ffmpeg(p: Path):
@@ -250,11 +245,14 @@ class AudioDriver:
         """min + feature * (max - min): a strength, or a z position for target 'height'."""
         return self.lo + self.feature_at_frame(k) * (self.hi - self.lo)
 
+    @property
+    def override_key(self) -> str:
+        return "strength" if self.target == "strength" else "position_z"
+
     def override_at_frame(self, k: int) -> tuple[int, dict]:
         """(magnet index, {"strength": v}) or (magnet index, {"position_z": z}); fold position_z
         into a position with ferro_art.controls.resolve_overrides before magnet_states."""
-        key = "strength" if self.target == "strength" else "position_z"
-        return self.magnet, {key: self.value_at_frame(k)}
+        return self.magnet, {self.override_key: self.value_at_frame(k)}
 
     def value_at_time(self, t: float) -> float:
         """Live: the value at t seconds into the track, linear between frames; min outside it."""
@@ -275,5 +273,4 @@ class AudioDriver:
         return self.value_at_time(time.monotonic() - self._t0)
 
     def override_at_time(self, t: float) -> tuple[int, dict]:
-        key = "strength" if self.target == "strength" else "position_z"
-        return self.magnet, {key: self.value_at_time(t)}
+        return self.magnet, {self.override_key: self.value_at_time(t)}

@@ -40,17 +40,13 @@ from typing import Callable
 
 import numpy as np
 
+from ferro_art.io import ffmpeg_exe
+
 log = logging.getLogger(__name__)
 
 
 class SinkError(RuntimeError):
     """A sink that can not take frames (ffmpeg failed, endpoint gone, ...)."""
-
-
-def ffmpeg_exe() -> str:
-    import imageio_ffmpeg
-
-    return imageio_ffmpeg.get_ffmpeg_exe()
 
 
 def as_rgb8(frame, width: int | None = None, height: int | None = None) -> np.ndarray:

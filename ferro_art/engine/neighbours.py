@@ -1,0 +1,99 @@
+"""Uniform-grid neighbour search with a counting sort (never O(N^2)).
+
+Cells have the size of the support radius h, so every neighbour of a particle lies in the 27
+cells around it. Steps: count particles per cell, exclusive prefix sum (a serial loop: Taichi's
+parallel prefix sum runs only on CUDA/Vulkan), scatter, then sort each cell's short list by
+particle index so that every later sum runs in the same order on every run (determinism on a
+multi-threaded CPU, where atomic ranks come in any order). Finally each fluid particle stores its
+neighbour list (fluid and boundary) once per step; all solver passes reuse it.
+"""
+
+import numpy as np
+import taichi as ti
+
+MAX_NEIGHBOURS = 80
+
+
+@ti.data_oriented
+class NeighbourGrid:
+    def __init__(self, lo, hi, h: float, n_total: int, n_query: int):
+        self.h = float(h)
+        self.lo = ti.Vector([float(c) for c in lo])
+        dims = [max(1, int(np.ceil((hi[a] - lo[a]) / h))) for a in range(3)]
+        self.dims = ti.Vector(dims)
+        self.n_cells = int(np.prod(dims))
+        self.n_total = n_total
+        self.cell_count = ti.field(ti.i32, self.n_cells)
+        self.cell_start = ti.field(ti.i32, self.n_cells + 1)
+        self.cell_of = ti.field(ti.i32, n_total)
+        self.rank = ti.field(ti.i32, n_total)
+        self.sorted = ti.field(ti.i32, n_total)
+        self.nb_count = ti.field(ti.i32, n_query)
+        self.nb = ti.field(ti.i32, (n_query, MAX_NEIGHBOURS))
+        self.overflow = ti.field(ti.i32, ())
+
+    @ti.func
+    def cell_coord(self, p):
+        c = ti.cast(ti.floor((p - self.lo) / self.h), ti.i32)
+        return ti.max(0, ti.min(c, self.dims - 1))
+
+    @ti.func
+    def cell_index(self, c):
+        return (c[0] * self.dims[1] + c[1]) * self.dims[2] + c[2]
+
+    @ti.kernel
+    def _count(self, x: ti.template(), n: ti.i32):
+        for c in range(self.n_cells):
+            self.cell_count[c] = 0
+        for i in range(n):
+            c = self.cell_index(self.cell_coord(x[i]))
+            self.cell_of[i] = c
+            self.rank[i] = ti.atomic_add(self.cell_count[c], 1)
+
+    @ti.kernel
+    def _prefix_sum(self):
+        ti.loop_config(serialize=True)
+        for c in range(self.n_cells):
+            self.cell_start[c + 1] = self.cell_start[c] + self.cell_count[c]
+
+    @ti.kernel
+    def _scatter(self, n: ti.i32):
+        for i in range(n):
+            self.sorted[self.cell_start[self.cell_of[i]] + self.rank[i]] = i
+        # insertion sort inside each cell: the lists are short (~10), and a fixed order makes sums reproducible
+        for c in range(self.n_cells):
+            a, b = self.cell_start[c], self.cell_start[c + 1]
+            for k in range(a + 1, b):
+                v = self.sorted[k]
+                m = k - 1
+                while m >= a and self.sorted[m] > v:
+                    self.sorted[m + 1] = self.sorted[m]
+                    m -= 1
+                self.sorted[m + 1] = v
+
+    @ti.kernel
+    def _lists(self, x: ti.template(), n_query: ti.i32):
+        h2 = self.h * self.h
+        for i in range(n_query):
+            ci = self.cell_coord(x[i])
+            cnt = 0
+            for off in ti.grouped(ti.ndrange((-1, 2), (-1, 2), (-1, 2))):
+                cc = ci + off
+                if 0 <= cc[0] < self.dims[0] and 0 <= cc[1] < self.dims[1] and 0 <= cc[2] < self.dims[2]:
+                    c = self.cell_index(cc)
+                    for k in range(self.cell_start[c], self.cell_start[c + 1]):
+                        j = self.sorted[k]
+                        if j != i and (x[i] - x[j]).norm_sqr() < h2:
+                            if cnt < MAX_NEIGHBOURS:
+                                self.nb[i, cnt] = j
+                                cnt += 1
+                            else:
+                                self.overflow[None] += 1
+            self.nb_count[i] = cnt
+
+    def build(self, x, n_total: int, n_query: int):
+        """Rebuild the grid over x[0:n_total] and the neighbour lists of x[0:n_query]."""
+        self._count(x, n_total)
+        self._prefix_sum()
+        self._scatter(n_total)
+        self._lists(x, n_query)

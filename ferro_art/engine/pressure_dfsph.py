@@ -1,0 +1,150 @@
+"""Divergence-free SPH (Bender & Koschier 2015/2017), in the density-ratio form.
+
+Two Jacobi-style solves share one factor a_i = 1 / (|sum_j V_j grad W_ij|^2 + sum_j |V_j grad W_ij|^2):
+- the divergence solve makes D(rho)/Dt = 0 (stable, few iterations),
+- the density solve makes the predicted density rho + dt D(rho)/Dt = rho0.
+Their per-particle stiffness k (pressure / rho0, in m^2/s^2) corrects velocities with
+dv_i = -dt sum_j V_j (k_i + k_j) grad W_ij (boundary j: k_j = 0, so the Jacobi step stays consistent
+with the factor a_i).
+Both are warm-started from the previous step; k is clamped at 0 (no tension from pressure), so
+pressure read-out = rho0 * k (the hydrostatic test checks it against rho g z).
+
+Reductions that decide the iteration count are summed as 64-bit integers (fixed point), which
+makes them independent of thread order: same preset + seed -> the same iterations and result.
+"""
+import taichi as ti
+
+from .kernels import cubic_grad
+
+FIXED = 1e9  # fixed-point scale for order-independent sums of residuals
+# Jacobi relaxation: the diagonal a_i neglects the coupling of neighbours through each other, and with
+# warm starting the undamped update amplifies a checkerboard mode near walls (measured: it diverged on
+# a resting pool at step 3); 0.5 is the IISPH choice and converges there.
+RELAX = 0.5
+
+
+@ti.kernel
+def compute_factor(p: ti.template()):
+    for i in range(p.n_fluid):
+        gsum = ti.Vector([0.0, 0.0, 0.0])
+        g2 = 0.0
+        for k in range(p.grid.nb_count[i]):
+            j = p.grid.nb[i, k]
+            g = p.vol[j] * cubic_grad(p.x[i] - p.x[j], p.h)
+            gsum += g
+            if j < p.n_fluid:
+                g2 += g.norm_sqr()
+        d = gsum.norm_sqr() + g2
+        # too few neighbours (spray): no pressure, as in SPlisHSPlasH
+        p.factor[i] = 1.0 / d if d > 1e-6 / (p.h * p.h) and p.grid.nb_count[i] >= 8 else 0.0
+
+
+@ti.func
+def density_rate(p: ti.template(), i):
+    """D(rho/rho0)/Dt = sum_j V_j (v_i - v_j) . grad W_ij  (boundary velocity 0)."""
+    d = 0.0
+    for k in range(p.grid.nb_count[i]):
+        j = p.grid.nb[i, k]
+        vj = ti.Vector([0.0, 0.0, 0.0])
+        if j < p.n_fluid:
+            vj = p.v[j]
+        d += p.vol[j] * (p.v[i] - vj).dot(cubic_grad(p.x[i] - p.x[j], p.h))
+    return d
+
+
+@ti.kernel
+def _divergence_residual(p: ti.template(), dt: ti.f32) -> ti.i64:
+    """s_i = D(rho/rho0)/Dt (signed, so the warm-started k can relax); error = mean compression * dt."""
+    total = ti.i64(0)
+    for i in range(p.n_fluid):
+        d = density_rate(p, i)
+        if p.rho[i] < 1.0 - 1e-3 or p.grid.nb_count[i] < 20:
+            d = -1e30  # free surface / spray: no divergence pressure (k -> 0 in _update_k)
+        else:
+            total += ti.cast(ti.max(d, 0.0) * dt * FIXED, ti.i64)
+        p.s[i] = d
+    return total
+
+
+@ti.kernel
+def _density_residual(p: ti.template(), dt: ti.f32) -> ti.i64:
+    total = ti.i64(0)
+    for i in range(p.n_fluid):
+        pred = p.rho[i] + dt * density_rate(p, i)
+        p.s[i] = pred - 1.0
+        total += ti.cast(ti.max(pred - 1.0, 0.0) * FIXED, ti.i64)
+    return total
+
+
+@ti.kernel
+def _update_k(p: ti.template(), kf: ti.template(), dt: ti.f32, scale: ti.f32):
+    """k_i <- max(k_i + s_i a_i * scale, 0); kf holds the increment to apply next in p.s."""
+    for i in range(p.n_fluid):
+        old = kf[i]
+        new = 0.0
+        if p.factor[i] > 0.0:
+            new = ti.max(old + p.s[i] * p.factor[i] * scale, 0.0)
+        kf[i] = new
+        p.s[i] = new - old  # increment applied to velocities below
+
+
+@ti.kernel
+def _apply(p: ti.template(), inc: ti.template(), dv_out: ti.template(), dt: ti.f32):
+    for i in range(p.n_fluid):
+        dv = ti.Vector([0.0, 0.0, 0.0])
+        for k in range(p.grid.nb_count[i]):
+            j = p.grid.nb[i, k]
+            kj = 0.0  # boundary: only i's own pressure acts (matches the boundary term of the density rate)
+            if j < p.n_fluid:
+                kj = inc[j]
+            dv -= p.vol[j] * (inc[i] + kj) * cubic_grad(p.x[i] - p.x[j], p.h)
+        dv_out[i] = dv  # Jacobi: all increments from the old velocities, then applied at once
+    for i in range(p.n_fluid):
+        p.v[i] += dt * dv_out[i]
+
+
+@ti.kernel
+def _copy(src: ti.template(), dst: ti.template(), n: ti.i32):
+    for i in range(n):
+        dst[i] = src[i]
+
+
+@ti.data_oriented
+class DFSPH:
+    """Holds the scratch needed to apply increments; k fields live in Particles."""
+
+    def __init__(self, p, cfg):
+        self.p = p
+        self.cfg = cfg
+        self.inc = ti.field(ti.f32, p.n_fluid)
+        self.dv = ti.Vector.field(3, ti.f32, p.n_fluid)
+        self.last = {"density_iterations": 0, "divergence_iterations": 0, "density_error": 0.0}
+
+    def compute_factor(self):
+        compute_factor(self.p)
+
+    def _solve(self, kf, residual, dt, tol, scale):
+        p, n = self.p, self.p.n_fluid
+        # warm start: apply last step's pressure first (Bender & Koschier 2017, section 4.3)
+        _copy(kf, self.inc, n)
+        _apply(p, self.inc, self.dv, dt)
+        it, err = 0, 0.0
+        while True:
+            err = residual(p, dt) / FIXED / n
+            if (it >= self.cfg.min_iterations and err <= tol) or it >= self.cfg.max_iterations:
+                break
+            _update_k(p, kf, dt, scale)
+            _copy(p.s, self.inc, n)
+            _apply(p, self.inc, self.dv, dt)
+            it += 1
+        return it, err
+
+    def divergence_solve(self, dt):
+        it, err = self._solve(self.p.kv, _divergence_residual, dt, self.cfg.max_divergence_error, RELAX / dt)
+        self.last["divergence_iterations"] = it
+        self.last["divergence_error"] = err
+
+    def density_solve(self, dt):
+        it, err = self._solve(self.p.k, _density_residual, dt, self.cfg.max_density_error, RELAX / (dt * dt))
+        self.last["density_iterations"] = it
+        self.last["density_error"] = err

@@ -1,0 +1,235 @@
+"""Simulation: owns the particle fields; `step()` reads like the method, on one screen.
+
+The engine does no I/O. Magnetics (external field, all-pairs magnetization, Kelvin force) is
+imported and compiled only when the scene has magnets.
+"""
+
+import time as _time
+from dataclasses import dataclass
+
+import numpy as np
+import taichi as ti
+
+from ..scene import lattice_counts, load_preset
+from ..scene.animation import magnet_states
+from . import backend
+from .boundary import boundary_volumes, calibrate_boundary, enforce_container, wall_particles
+from .density import compute_density
+from .particles import Particles
+from .timestep import choose_dt, max_speed_and_acceleration
+
+SUPPORT = 2.0  # support radius h in particle spacings (kernels.py explains why not the paper's 1.3)
+
+
+class SimulationError(RuntimeError):
+    """The simulation can not go on (NaN/Inf, time step below min_dt); the message says why."""
+
+
+def fluid_positions(scene) -> np.ndarray:
+    """Initial fluid particles: a cubic lattice in every block, jittered by the scene's seed."""
+    dx = scene.particles.spacing
+    blocks = []
+    for b in scene.fluid:
+        n = lattice_counts(b, dx)
+        axes = [b.min[a] + (np.arange(n[a]) + 0.5) * dx for a in range(3)]
+        g = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        blocks.append(g)
+    x = np.concatenate(blocks)
+    if scene.particles.jitter > 0:
+        rng = np.random.default_rng(scene.seed)
+        x = x + rng.uniform(-1, 1, x.shape) * scene.particles.jitter * dx
+    size = np.asarray(scene.container.size)
+    return np.clip(x, 0.25 * dx, size - 0.25 * dx).astype(np.float32)
+
+
+@ti.kernel
+def _clear_and_gravity(p: ti.template(), g: ti.types.vector(3, ti.f32)):
+    for i in range(p.n_fluid):
+        p.a[i] = g
+
+
+@ti.kernel
+def _kick(p: ti.template(), dt: ti.f32):
+    for i in range(p.n_fluid):
+        p.v[i] += dt * p.a[i]
+
+
+@ti.kernel
+def _drift(p: ti.template(), dt: ti.f32):
+    for i in range(p.n_fluid):
+        p.x[i] += dt * p.v[i]
+
+
+@dataclass
+class StepStats:
+    dt: float = 0.0
+    dt_limit: str = ""
+    max_speed: float = 0.0
+    density_iterations: int = 0
+    divergence_iterations: int = 0
+    density_error: float = 0.0
+    clamped: int = 0
+    magnetization_iterations: int = 0
+    magnetization_converged: bool = True
+
+
+class Simulation:
+    """SPH ferrofluid. ``Simulation(scene_or_path, arch="auto")``; ``step()``, ``advance(seconds)``."""
+
+    def __init__(self, scene, arch: str = "auto"):
+        if not hasattr(scene, "solver"):
+            scene = load_preset(scene)
+        self.scene = scene
+        self.arch = backend.init(arch)
+        s = scene
+        dx = s.particles.spacing
+        self.h = SUPPORT * dx
+        self.size = np.asarray(s.container.size, np.float32)
+        xf = fluid_positions(s)
+        xb = wall_particles(self.size, dx).astype(np.float32)
+        self.n = len(xf)
+        pad = self.h
+        self.p = p = Particles(self.n, len(xb), dx, self.h, s.material.rest_density, -pad * np.ones(3), self.size + pad)
+        x = np.concatenate([xf, xb])
+        p.x.from_numpy(x)
+        p.vol.from_numpy(np.full(len(x), p.V0, np.float32))
+        p.neighbours()
+        boundary_volumes(p)
+        self.boundary_gamma = calibrate_boundary(p, xf, self.size)
+        self.gravity = ti.Vector(list(s.solver.gravity))
+        g = float(np.linalg.norm(s.solver.gravity))
+        depth = max(b.max[2] - b.min[2] for b in s.fluid)
+        self.sound_speed = s.solver.stiffness * np.sqrt(max(g, 1e-3) * max(depth, dx)) if s.solver.pressure == "wcsph" else 0.0
+        if s.solver.pressure == "dfsph":
+            from .pressure_dfsph import DFSPH
+
+            self.pressure = DFSPH(p, s.solver)
+        else:
+            self.pressure = None
+        self.magnetics = None
+        if s.magnets:  # only a scene with magnets pays for magnetics (compile and run)
+            from .magnetics_stage import MagneticsStage
+
+            self.magnetics = MagneticsStage(self)
+        self.overrides: dict = {}
+        self.time = 0.0
+        self.steps = 0
+        self.dt = s.solver.max_dt * 0.1
+        self.stats = StepStats()
+        self.wall_seconds = 0.0
+
+    # ---- one step -------------------------------------------------------------------------
+    def step(self, max_dt=None) -> float:
+        """Advance by one adaptive time step (at most ``max_dt``); return the dt taken."""
+        t0 = _time.perf_counter()
+        s, p, st = self.scene, self.p, self.stats
+        p.neighbours()
+        compute_density(p)
+        if self.pressure is not None:
+            self.pressure.compute_factor()
+            self.pressure.divergence_solve(self.dt)  # D rho / Dt = 0 with last step's dt
+        _clear_and_gravity(p, self.gravity)
+        self._non_pressure_forces()
+        vmax, amax, bad = max_speed_and_acceleration(p)
+        if bad > 0:
+            raise SimulationError(f"t = {self.time:.5f} s, step {self.steps}: {int(bad)} particles have NaN/Inf state; stopping")
+        dt, st.dt_limit = choose_dt(s.solver, s.material, self.h, p.spacing, vmax, amax, self.sound_speed)
+        if max_dt is not None and max_dt < dt:
+            dt, st.dt_limit = max_dt, "frame"
+        if dt < s.solver.min_dt and st.dt_limit != "frame":
+            raise SimulationError(
+                f"t = {self.time:.5f} s: time step {dt:.3g} s ({st.dt_limit} limit, v_max {vmax:.3g} m/s, "
+                f"a_max {amax:.3g} m/s^2) fell below solver.min_dt = {s.solver.min_dt:g} s; stopping"
+            )
+        if self.pressure is not None:
+            _kick(p, dt)
+            self.pressure.density_solve(dt)  # rho* = rho0
+            st.density_iterations = self.pressure.last["density_iterations"]
+            st.divergence_iterations = self.pressure.last["divergence_iterations"]
+            st.density_error = self.pressure.last["density_error"]
+        else:
+            from .pressure_wcsph import add_pressure_acceleration
+
+            add_pressure_acceleration(p, float(self.sound_speed**2))
+            _kick(p, dt)
+        _drift(p, dt)
+        st.clamped = enforce_container(p, ti.Vector(list(map(float, self.size))), 0.25 * p.spacing)
+        st.dt, st.max_speed = dt, vmax
+        self.dt = dt
+        self.time += dt
+        self.steps += 1
+        self.wall_seconds += _time.perf_counter() - t0
+        return dt
+
+    def _non_pressure_forces(self):
+        s, p = self.scene, self.p
+        m = s.material
+        if m.viscosity > 0:
+            from .viscosity import add_viscosity
+
+            add_viscosity(p, m.viscosity)
+        if m.surface_tension > 0 and m.surface_tension_model == "akinci2013":
+            from .surface_tension import add_akinci_surface_tension, compute_normals
+
+            compute_normals(p)
+            add_akinci_surface_tension(p, m.surface_tension)
+        elif m.surface_tension > 0 and m.surface_tension_model == "paper":
+            from .surface_tension import add_paper_surface_tension
+
+            add_paper_surface_tension(p, m.surface_tension)
+        if self.magnetics is not None:
+            self.magnetics.add_forces(magnet_states(s.magnets, self.time, self.overrides))
+
+    def advance(self, seconds: float) -> int:
+        """Step until ``seconds`` more of simulated time have passed (the last step is shortened)."""
+        end = self.time + seconds
+        n = 0
+        while self.time < end - 1e-12:
+            self.step(max_dt=end - self.time)
+            n += 1
+            if n > self.scene.solver.substeps_max * max(1, int(np.ceil(seconds * 30))):
+                raise SimulationError(f"more than {n} steps for {seconds} s: time step collapsed")
+        return n
+
+    # ---- read-outs (numpy) ----------------------------------------------------------------
+    def positions(self) -> np.ndarray:
+        return self.p.x.to_numpy()[: self.n]
+
+    def velocities(self) -> np.ndarray:
+        return self.p.v.to_numpy()
+
+    def densities(self) -> np.ndarray:
+        """Density in kg/m^3."""
+        return self.p.rho.to_numpy() * self.p.rho0
+
+    def pressures(self) -> np.ndarray:
+        """Pressure in Pa. DFSPH: rho0 (k + k_v), both solves act as pressure on the velocities
+        (Bender & Koschier 2017); WCSPH: the Tait pressure."""
+        k = self.p.k.to_numpy()
+        if self.pressure is not None:
+            k = k + self.p.kv.to_numpy()
+        return k * self.p.rho0
+
+    def magnetic_field(self):
+        """H at the fluid particles (A/m), or None for a scene without magnets."""
+        return None if self.magnetics is None else self.magnetics.field_numpy()
+
+    @property
+    def particle_mass(self) -> float:
+        return self.p.rho0 * self.p.V0
+
+    def kinetic_energy(self) -> float:
+        v = self.velocities().astype(np.float64)
+        return 0.5 * self.particle_mass * float((v * v).sum())
+
+    def potential_energy(self) -> float:
+        """Gravitational potential energy relative to z = 0 (J)."""
+        g = np.asarray(self.scene.solver.gravity, float)
+        return -self.particle_mass * float((self.positions().astype(np.float64) @ g).sum())
+
+    def set_overrides(self, overrides: dict) -> None:
+        """Live control of magnets (OSC, audio): {index: {field: value}} over the keyframed state."""
+        self.overrides = dict(overrides)
+
+    def magnet_states(self):
+        return magnet_states(self.scene.magnets, self.time, self.overrides)

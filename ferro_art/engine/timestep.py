@@ -1,0 +1,44 @@
+"""Adaptive time step: the smallest of the limits that keep explicit SPH stable.
+
+- CFL:           dt <= cfl * h / v_max          (a particle moves less than a fraction of h)
+- acceleration:  dt <= 0.25 sqrt(h / a_max)     (Monaghan 1992; a_max of non-pressure forces)
+- viscosity:     dt <= 0.125 h^2 / nu           (explicit diffusion)
+- capillary:     dt <= sqrt(rho0 dx^3 / (2 pi sigma))  (Brackbill 1992)
+- sound (WCSPH): dt <= cfl * h / (c + v_max)
+- the preset's max_dt.
+Also the place where NaN/Inf is detected: the reductions see every velocity and acceleration.
+"""
+import math
+
+import taichi as ti
+
+
+@ti.kernel
+def max_speed_and_acceleration(p: ti.template()) -> ti.types.vector(3, ti.f32):
+    """(max |v|, max |a|, count of non-finite values) over fluid particles."""
+    vmax = 0.0
+    amax = 0.0
+    bad = 0.0
+    for i in range(p.n_fluid):
+        v2 = p.v[i].norm_sqr()
+        a2 = p.a[i].norm_sqr()
+        x2 = p.x[i].norm_sqr()
+        if not (v2 < 1e30 and a2 < 1e30 and x2 < 1e30):  # false for NaN and Inf
+            bad += 1.0
+        else:
+            ti.atomic_max(vmax, ti.sqrt(v2))
+            ti.atomic_max(amax, ti.sqrt(a2))
+    return ti.Vector([vmax, amax, bad])
+
+
+def choose_dt(solver, material, h, dx, vmax, amax, sound_speed=0.0):
+    """Return (dt, name of the limit that set it)."""
+    lim = {"max_dt": solver.max_dt, "cfl": solver.cfl * h / max(vmax + sound_speed, 1e-12)}
+    if amax > 0:
+        lim["acceleration"] = 0.25 * math.sqrt(h / amax)
+    if material.viscosity > 0:
+        lim["viscosity"] = 0.125 * h * h / material.viscosity
+    if material.surface_tension > 0 and material.surface_tension_model != "none":
+        lim["capillary"] = math.sqrt(material.rest_density * dx**3 / (2 * math.pi * material.surface_tension))
+    name = min(lim, key=lim.get)
+    return lim[name], name

@@ -1,0 +1,26 @@
+"""Explicit viscosity from the SPH Laplacian of velocity (Monaghan 2005 / Bender's form).
+
+a_i = 2 (d+2) nu sum_j V_j/rho_j (v_ij . x_ij) / (|x_ij|^2 + 0.01 h^2) grad W_ij, d = 3;
+boundary particles count as fluid at rest (no-slip). It is stable for dt <= 0.125 h^2 / nu
+(the time-step limit in timestep.py).
+"""
+import taichi as ti
+
+from .kernels import cubic_grad
+
+
+@ti.kernel
+def add_viscosity(p: ti.template(), nu: ti.f32):
+    for i in range(p.n_fluid):
+        acc = ti.Vector([0.0, 0.0, 0.0])
+        for k in range(p.grid.nb_count[i]):
+            j = p.grid.nb[i, k]
+            xij = p.x[i] - p.x[j]
+            vj = ti.Vector([0.0, 0.0, 0.0])
+            rj = 1.0
+            if j < p.n_fluid:
+                vj = p.v[j]
+                rj = p.rho[j]
+            vij = p.v[i] - vj
+            acc += p.vol[j] / rj * vij.dot(xij) / (xij.norm_sqr() + 0.01 * p.h * p.h) * cubic_grad(xij, p.h)
+        p.a[i] += 10.0 * nu * acc

@@ -15,7 +15,8 @@ import imageio_ffmpeg
 import numpy as np
 import pytest
 
-from ferro_art.io.sinks import FfmpegSink, LiveSink, MjpegPreview, RawStdoutSink, SinkError, ffmpeg_exe, probe
+from ferro_art.io.sinks import (FfmpegSink, LiveSink, MjpegPreview, RawStdoutSink, SinkError, container_for,
+                                ffmpeg_exe, probe)
 
 W, H, FPS = 160, 96, 30.0
 
@@ -190,6 +191,12 @@ def test_udp_stream_is_mpegts():
 
 
 def test_bad_targets_are_clear_errors(tmp_path):
+    assert container_for("srt://10.0.0.2:9000?mode=caller") == ("mpegts", True)
+    assert container_for("udp://239.0.0.1:1234") == ("mpegts", True)
+    assert container_for("rtmp://host/live/key") == ("flv", True)
+    assert container_for("out/a.TS") == ("mpegts", False) and container_for("a.mp4") == ("mp4", False)
+    with pytest.raises(ValueError, match="unsupported stream URL scheme 'http'"):
+        container_for("http://example.org/x")
     with pytest.raises(ValueError, match="unsupported output file type '.gif'"):
         FfmpegSink(str(tmp_path / "x.gif"), W, H, FPS)
     with pytest.raises(ValueError, match="even"):

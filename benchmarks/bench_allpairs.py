@@ -7,7 +7,7 @@ For each N: the Taichi product ``sum_{i != j} T(x_j - x_i) m_i`` (kernel alone, 
 numpy reference ``dipole_sum_numpy`` in float32 and float64 (chunks of 256 targets to bound
 memory; for N > 4096 numpy runs a subset of targets and its full time is extrapolated
 linearly in the number of targets -- printed as "est."). Pair interactions per second,
-GFLOP/s at ``FLOPS_PER_PAIR`` (28; FMA = 2, rsqrt = 1), ms per product, ratio to numpy.
+GFLOP/s at ``FLOPS_PER_PAIR`` (31; FMA = 2, rsqrt = 1), ms per product, ratio to numpy.
 
 The fp32 FMA peak of this CPU is given two ways:
   theoretical = cores x MHz (/proc/cpuinfo) x lanes (16 with avx512f, 8 with avx2) x FMA
@@ -15,7 +15,8 @@ The fp32 FMA peak of this CPU is given two ways:
   measured    = a Taichi kernel of pure multiply-adds whose inner loop LLVM vectorises
                 (8 unmergeable chains of 16 dependent steps per element); Taichi's code
                 stays latency bound there, so it is a lower bound on the peak.
-and the product's GFLOP/s is printed as a percentage of each.
+and the product's GFLOP/s is printed as a percentage of the theoretical peak (the measured
+loop is slower than the product kernel itself, so it is no peak; it is printed for reference).
 """
 import argparse
 import os
@@ -112,10 +113,10 @@ def main():
     peak_meas = measured_fma_peak(ti) if arch == "cpu" else float("nan")
     if arch == "cpu":
         print(f"fp32 FMA peak, theoretical: {peak_theory:.1f} GFLOP/s  ({how})")
-        print(f"fp32 FMA loop measured in Taichi (latency bound, a lower bound on the peak): {peak_meas:.1f} GFLOP/s")
+        print(f"fp32 FMA loop measured in Taichi (not tight: slower than the product kernel; a lower bound): {peak_meas:.1f} GFLOP/s")
     print()
     hdr = (f"{'N':>6} {'ti ms':>8} {'ti+copy ms':>10} {'Gpair/s':>8} {'GFLOP/s':>8} {'%peak th':>8} "
-           f"{'%ti-fma':>8} {'np32 ms':>10} {'np64 ms':>10} {'x np32':>7} {'x np64':>7} {'max rel err':>11}")
+           f"{'np32 ms':>10} {'np64 ms':>10} {'x np32':>7} {'x np64':>7} {'max rel err':>11}")
     print(hdr)
     rng = np.random.default_rng(0)
     rows = []
@@ -158,12 +159,12 @@ def main():
         err = np.abs(sub - ref64).max() / np.abs(ref64).max()
         est = " est." if nt < n else ""
         print(f"{n:>6} {best_k*1e3:>8.2f} {best_c*1e3:>10.2f} {gpair:>8.3f} {gflops:>8.1f} "
-              f"{100*gflops/peak_theory:>7.1f}% {100*gflops/peak_meas:>7.1f}% "
+              f"{100*gflops/peak_theory:>7.1f}% "
               f"{np32*1e3:>10.0f}{est:5} {np64*1e3:>10.0f}{est:5} {np32/best_k:>7.1f} {np64/best_k:>7.1f} {err:>11.2e}")
         rows.append((n, best_k, np32, np64))
     if arch == "cpu":
-        print(f"\ntargets: >= 40x numpy and >= 30 % of the fp32 FMA peak "
-              f"(theoretical {peak_theory:.0f}, measured {peak_meas:.0f} GFLOP/s)")
+        print(f"\ntargets: >= 40x numpy (float32 column is the stricter one) and >= 30 % of the "
+              f"theoretical fp32 FMA peak ({peak_theory:.0f} GFLOP/s)")
     if any(n > 4096 for n in args.sizes):
         print(f"numpy for N > 4096: {args.numpy_targets} random targets timed, full time extrapolated (est.)")
 

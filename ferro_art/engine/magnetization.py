@@ -47,9 +47,13 @@ struct-of-arrays: six 1D float32 fields, so the inner loop makes contiguous load
 vectorises on the CPU (8 lanes; measured 2x slower with a 2D ``(3, n)`` field). Positions are in units of the spacing and the
 ``V chi / (4 pi s^3)`` factor is folded into the moments, so the loop is unit free. The i = j
 term is not branched away: with r clamped to s it is exactly ``-m_j / s^3`` and is added back
-after the loop. Flops per pair (FMA = 2, rsqrt = 1): 3 (difference) + 5 (r^2) + 1 (clamp)
-+ 1 (rsqrt) + 2 (1/r^2, 1/r^3) + 5 (m.r) + 2 (3 m.r / r^2) + 9 (accumulate 3 components)
-= 28 (``FLOPS_PER_PAIR``).
+after the loop. Flops per pair (FMA = 2, rsqrt = 1; checked against the x86 code LLVM emits:
+vsubps x3, vmulps + 2 vfmadd, vmaxps, vsqrtps + vdivps, 3 vmulps, vmulps + 2 vfmadd,
+6 vfnmadd): 3 (difference) + 5 (r^2) + 1 (clamp) + 1 (rsqrt) + 2 (1/r^2, 1/r^3) + 5 (m.r)
++ 2 (3 m.r / r^2) + 12 (per component: s dx - m, times 1/r^3, accumulate) = 31
+(``FLOPS_PER_PAIR``). On the CPU the loop runs 8 lanes wide (ymm) and is bound by the
+divider (vsqrtps + vdivps, ~11 cycles per 8 pairs); a bit-trick rsqrt with two Newton steps
+(no divider) measured 20 % slower, so the plain ``ti.rsqrt`` stays.
 """
 import math
 import time
@@ -61,7 +65,7 @@ import taichi as ti
 from . import backend
 
 FOUR_PI = 4.0 * math.pi
-FLOPS_PER_PAIR = 28
+FLOPS_PER_PAIR = 31
 TILE = 1024  # sources per partial sum (float32 accumulation error ~ (TILE + N/TILE) eps)
 METHODS = ("krylov", "fixed_point", "neighbours", "neighbours_fixed_point", "external")
 

@@ -171,3 +171,20 @@ def test_convergence_history_krylov_beats_neighbours():
     assert all(b <= a * (1 + 1e-3) for a, b in zip(res, res[1:]))
     # neighbours-only never gets close (Fig. 4, error 2)
     assert min(r["rmse_vs_reference"] for r in rows_n) > 100 * rows_k[-1]["rmse_vs_reference"]
+
+
+def test_solve_with_magnets_uses_the_magnet_set():
+    # the engine path: MagnetSet -> H_ext field -> solve; same answer as numpy field + dense solve
+    x = random_cloud(200, seed=8) + [0.0, 0.0, 0.005]
+    coil = MagnetState("coil", (0.002, 0.003, -0.01), (0, 0, 1), 50.0, radius=0.01, turns=10)
+    mags = mg.MagnetSet(2)
+    mags.update([coil])
+    xf = ti.Vector.field(3, ti.f32, shape=256)
+    xs = np.zeros((256, 3), np.float32)
+    xs[:200] = x
+    xf.from_numpy(xs)
+    solver = mz.MagnetizationSolver(256)
+    info = solver.solve_with_magnets(xf, 200, mags, V, 2.0, S)
+    assert info["converged"]
+    ref = mz.solve_dense(x, V, 2.0, mg.external_field([coil], x), S)
+    assert np.linalg.norm(solver.H.to_numpy()[:200] - ref) / np.linalg.norm(ref) < 1e-4

@@ -251,6 +251,7 @@ class MagnetizationSolver:
         self.h_in = ti.Vector.field(3, ti.f32, shape=n)  # H iterate from numpy
         self.P = ti.Vector.field(3, ti.f32, shape=n)  # product out
         self._h_np = np.zeros((n, 3), np.float32)
+        self._h_ext = None  # H_ext for solve_with_magnets, made on first use
         self._x_in = None  # vec3 staging fields for the numpy API, made on first use
         self._h_in = None
         self._h_prev = None
@@ -412,6 +413,13 @@ class MagnetizationSolver:
         info["seconds"] = time.perf_counter() - t0
         self.last_info = info
         return info
+
+    def solve_with_magnets(self, x_field, n, magnets, volume, chi, spacing, **kwargs) -> dict:
+        """:meth:`solve` with ``H_ext`` filled from a :class:`~ferro_art.engine.magnets.MagnetSet`."""
+        if self._h_ext is None:
+            self._h_ext = ti.Vector.field(3, ti.f32, shape=self.n_max)
+        magnets.fill_external(x_field, int(n), self._h_ext)
+        return self.solve(x_field, n, self._h_ext, volume, chi, spacing, **kwargs)
 
     def _fixed_point(self, b, x0, chi, tol, max_iter, use_cut, callback):
         """The paper's iteration, Clausius-Mossotti form: H <- (H_ext + T m(H)) / (1 + chi/3)."""

@@ -1,0 +1,262 @@
+"""Where the spikes are: local magnetization, field direction and spike state on a coarse grid.
+
+Particles carry the field H (A/m). They deposit H (trilinear weights, fixed-point integer
+atomics: deterministic) onto a coarse grid whose nodes are the surface grid's block corners
+(4 surface cells apart). Per node this gives |M| = chi |H|, the field direction (flipped to
+point out of the fluid, so spikes grow outwards whatever the magnet's polarity) and a spike
+state that persists frame to frame: on above Mc, off below (1 - hysteresis) Mc, height
+relaxing to beta lambda_c M / Mc with time constant tau (numpy twins in ``ferro_art.spikes``).
+Nodes in the air just above the fluid get their values from filled-in neighbours, so a spike
+tip that rises above the particles still knows its height.
+
+The spikes themselves are evaluated procedurally at march time (``raymarch.py``): their tips
+stay sharp at any grid size.
+"""
+import math
+
+import numpy as np
+import taichi as ti
+
+from .. import spikes as sp
+from .surface import BLOCK
+
+_FIXED = float(1 << 24)  # fixed-point scale for deposits (i64)
+_HCLAMP = 1000.0  # |H| / H_ref clamp before the fixed-point deposit (overflow guard)
+FILL_PASSES = 4  # coarse cells of air filled above the fluid (4 x 4 surface cells)
+
+
+@ti.data_oriented
+class SpikeGrid:
+    """Coarse grid of field, magnetization and spike height over the container.
+
+    surface: the :class:`SurfaceGrid` (sets the node layout); Mc, lambda_c: onset values;
+    chi: susceptibility; spikes_cfg: the [spikes] section; applied_field: H given at the
+    particles is the applied (external) field rather than the field inside the fluid, so the
+    flat-layer demagnetization M = chi H / (1 + chi) is used.
+    """
+
+    def __init__(self, surface, Mc, lambda_c, chi, spikes_cfg, applied_field=False):
+        self.shape = tuple(b + 1 for b in surface.block_shape)
+        self.dxc = surface.dx * BLOCK
+        self.Mc, self.lambda_c, self.chi = float(Mc), float(lambda_c), float(chi)
+        self.cfg = spikes_cfg
+        self.m_per_h = chi / (1.0 + chi) if applied_field else chi
+        self.h_ref = self.Mc / max(self.m_per_h, 1e-12)  # |H| giving M = Mc
+        self.wsum = ti.field(ti.i64, shape=self.shape)
+        self.hsum = ti.Vector.field(3, ti.i64, shape=self.shape)
+        self.ratio = ti.field(ti.f32, shape=self.shape)  # M / Mc
+        self.ratio_b = ti.field(ti.f32, shape=self.shape)
+        self.dir = ti.Vector.field(3, ti.f32, shape=self.shape)  # unit, out of the fluid
+        self.dir_b = ti.Vector.field(3, ti.f32, shape=self.shape)
+        self.valid = ti.field(ti.i32, shape=self.shape)
+        self.valid_b = ti.field(ti.i32, shape=self.shape)
+        self.on = ti.field(ti.i32, shape=self.shape)
+        self.state_height = ti.field(ti.f32, shape=self.shape)  # peak-to-trough spike height, m
+        self.height = ti.field(ti.f32, shape=self.shape)  # the same, smoothed: what is rendered
+        self.stats = ti.field(ti.i64, shape=9)  # sum h, h ratio, h x, h y, h z, max h, h dx, h dy, h dz
+        self.dxc_v = ti.Vector(list(self.dxc.astype(np.float32)))
+        self.n_v = ti.Vector(list(self.shape))
+        # per-frame pattern parameters (smoothed): k, origin
+        self.k = 2.0 * math.pi / self.lambda_c
+        self.origin = None
+        self.max_height = 0.0
+        self.mean_dir = np.array([0.0, 0.0, 1.0])
+
+    @ti.kernel
+    def _clear(self):
+        for I in ti.grouped(self.wsum):
+            self.wsum[I] = 0
+            self.hsum[I] = ti.Vector([0, 0, 0], ti.i64)
+
+    @ti.kernel
+    def _deposit(self, x: ti.template(), h: ti.template(), n: ti.i32, inv_href: ti.f32):
+        for p in range(n):
+            g = x[p] / self.dxc_v
+            for a in ti.static(range(3)):
+                g[a] = ti.min(ti.max(g[a], 0.0), self.n_v[a] - 1 - 1e-4)
+            i0 = ti.cast(ti.floor(g), ti.i32)
+            f = g - i0
+            hv = h[p] * inv_href
+            hv = ti.min(ti.max(hv, -_HCLAMP), _HCLAMP)
+            for c in ti.static(ti.ndrange(2, 2, 2)):
+                w = 1.0
+                for a in ti.static(range(3)):
+                    w *= f[a] if c[a] == 1 else 1.0 - f[a]
+                I = i0 + ti.Vector(c)
+                ti.atomic_add(self.wsum[I], ti.cast(w * _FIXED, ti.i64))
+                for a in ti.static(range(3)):
+                    ti.atomic_add(self.hsum[I][a], ti.cast(w * hv[a] * _FIXED, ti.i64))
+
+    @ti.func
+    def _w(self, I):
+        J = ti.min(ti.max(I, 0), self.n_v - 1)
+        return ti.cast(self.wsum[J], ti.f32) / _FIXED
+
+    @ti.kernel
+    def _finalize(self, w_min: ti.f32):
+        # field per node; direction flipped to the outward side: opposite to grad(weight)
+        for I in ti.grouped(self.wsum):
+            w = ti.cast(self.wsum[I], ti.f32) / _FIXED
+            if w > w_min:
+                hv = ti.Vector([ti.cast(self.hsum[I][a], ti.f32) for a in range(3)]) / (_FIXED * w)
+                mag = hv.norm()
+                gw = ti.Vector([0.0, 0.0, 0.0])
+                for a in ti.static(range(3)):
+                    e = ti.Vector([1 if b == a else 0 for b in range(3)])
+                    gw[a] = self._w(I + e) - self._w(I - e)
+                d = ti.Vector([0.0, 0.0, 1.0])
+                if mag > 1e-12:
+                    d = hv / mag
+                # out of the fluid: against grad(weight) where the node sees the surface; in the
+                # bulk (no gradient) upwards, which matches the free top surface
+                if gw.norm() > 0.05 * w:
+                    if d.dot(gw) > 0.0:
+                        d = -d
+                elif d[2] < 0.0:
+                    d = -d
+                self.ratio[I] = mag  # |H| / h_ref = M / Mc
+                self.dir[I] = d
+                # 2: next to air (surface node), 1: interior
+                air = 0
+                for q in range(6):
+                    a = q // 2
+                    s = 1 - 2 * (q % 2)
+                    e = ti.Vector([s if a == 0 else 0, s if a == 1 else 0, s if a == 2 else 0])
+                    J = I + e
+                    if (J >= 0).all() and (J < self.n_v).all():
+                        if ti.cast(self.wsum[J], ti.f32) / _FIXED <= w_min:
+                            air = 1
+                self.valid[I] = 1 + air
+            else:
+                self.ratio[I] = 0.0
+                self.dir[I] = ti.Vector([0.0, 0.0, 1.0])
+                self.valid[I] = 0
+
+    @ti.kernel
+    def _fill(self, src_r: ti.template(), src_d: ti.template(), src_v: ti.template(),
+              dst_r: ti.template(), dst_d: ti.template(), dst_v: ti.template()):
+        # one ring of empty (air) nodes takes the mean of its valid face neighbours
+        for I in ti.grouped(src_r):
+            dst_r[I] = src_r[I]
+            dst_d[I] = src_d[I]
+            dst_v[I] = src_v[I]
+            if src_v[I] == 0:
+                cnt = 0
+                r = 0.0
+                d = ti.Vector([0.0, 0.0, 0.0])
+                for q in range(6):
+                    a = q // 2
+                    s = 1 - 2 * (q % 2)
+                    e = ti.Vector([s if a == 0 else 0, s if a == 1 else 0, s if a == 2 else 0])
+                    J = I + e
+                    if (J >= 0).all() and (J < self.n_v).all():
+                        if src_v[J] >= 1:
+                            cnt += 1
+                            r += src_r[J]
+                            d += src_d[J]
+                if cnt > 0:
+                    dst_r[I] = r / cnt
+                    dst_d[I] = d.normalized(1e-12)
+                    dst_v[I] = 3  # filled (air above the fluid)
+
+    @ti.kernel
+    def _update_state(self, dt_over_tau: ti.f32, off_ratio: ti.f32, height_per_ratio: ti.f32, cap: ti.f32):
+        # hysteresis + first-order growth/decay (numpy twins: spikes.hysteresis_on, update_amplitude)
+        decay = ti.exp(-dt_over_tau)
+        for a in range(9):
+            self.stats[a] = 0
+        for I in ti.grouped(self.state_height):
+            r = self.ratio[I]
+            on = self.on[I]
+            if r > 1.0:
+                on = 1
+            elif r < off_ratio:
+                on = 0
+            self.on[I] = on
+            target = ti.min(height_per_ratio * r, cap) if on == 1 else 0.0
+            h = target + (self.state_height[I] - target) * decay
+            if h < 1e-9:
+                h = 0.0
+            self.state_height[I] = h
+            if h > 0.0 and self.valid[I] >= 2:  # statistics of the surface (and air) nodes only
+                hq = h / self.dxc_v[2]  # height in coarse cells, fixed point
+                ti.atomic_add(self.stats[0], ti.cast(hq * 4096.0, ti.i64))
+                ti.atomic_add(self.stats[1], ti.cast(hq * r * 4096.0, ti.i64))
+                for a in ti.static(range(3)):
+                    ti.atomic_add(self.stats[2 + a], ti.cast(hq * I[a] * 4096.0, ti.i64))
+                ti.atomic_max(self.stats[5], ti.cast(hq * 4096.0, ti.i64))
+                for a in ti.static(range(3)):
+                    ti.atomic_add(self.stats[6 + a], ti.cast(hq * self.dir[I][a] * 4096.0, ti.i64))
+
+    @ti.kernel
+    def _smooth_dir(self):
+        # same filter on the direction (the air fill leaves kinks): gently curved spikes
+        for I in ti.grouped(self.dir):
+            acc = ti.Vector([0.0, 0.0, 0.0])
+            for c in ti.grouped(ti.ndrange(3, 3, 3)):
+                w = 1.0
+                for a in ti.static(range(3)):
+                    w *= 2.0 if c[a] == 1 else 1.0
+                J = ti.min(ti.max(I + c - 1, 0), self.n_v - 1)
+                acc += w * self.dir[J]
+            self.dir_b[I] = acc.normalized(1e-12)
+        for I in ti.grouped(self.dir):
+            self.dir[I] = self.dir_b[I]
+
+    @ti.kernel
+    def _smooth_height(self):
+        # [1 2 1]^3 / 64 filter: the on/off jump at the edge of the spiked region becomes a
+        # ramp over two coarse cells instead of a wall
+        for I in ti.grouped(self.height):
+            acc = 0.0
+            for c in ti.grouped(ti.ndrange(3, 3, 3)):
+                w = 1.0
+                for a in ti.static(range(3)):
+                    w *= 2.0 if c[a] == 1 else 1.0
+                J = ti.min(ti.max(I + c - 1, 0), self.n_v - 1)
+                acc += w * self.state_height[J]
+            self.height[I] = acc / 64.0
+
+    def update(self, x, h, n, dt):
+        """Deposit the field of n particles, update the spike state by dt, refresh k and origin."""
+        self._clear()
+        if h is not None and n > 0:
+            self._deposit(x, h, n, 1.0 / self.h_ref)
+        self._finalize(0.05)  # nodes with < 5 % of a particle's weight count as air
+        a = (self.ratio, self.dir, self.valid)
+        b = (self.ratio_b, self.dir_b, self.valid_b)
+        for _ in range(FILL_PASSES // 2):  # even count: the result ends in the primary fields
+            self._fill(*a, *b)
+            self._fill(*b, *a)
+        self._smooth_dir()
+        tau = float(self.cfg.time_constant)
+        dt_over_tau = 1e9 if tau <= 0.0 else float(dt) / tau
+        hpr = float(self.cfg.beta) * self.lambda_c  # height per (M / Mc): spikes.spike_height
+        cap = sp.MAX_HEIGHT_WAVELENGTHS * self.lambda_c
+        self._update_state(dt_over_tau, 1.0 - float(self.cfg.hysteresis), hpr, cap)
+        self._smooth_height()
+        st = self.stats.to_numpy().astype(np.float64) / 4096.0
+        # interior nodes (stronger field nearer the magnet) enter the trilinear height at the
+        # surface too: allow 50 % more than the surface maximum, never more than the cap
+        self.max_height = min(1.5 * st[5] * self.dxc[2], cap)
+        if st[0] > 0.0:
+            mean_ratio = st[1] / st[0]
+            centroid = st[2:5] / st[0] * self.dxc
+            md = st[6:9]
+            md = md / np.linalg.norm(md) if np.linalg.norm(md) > 1e-9 * st[0] else np.array([0.0, 0.0, 1.0])
+            lam = sp.spike_wavelength(mean_ratio, 1.0, self.lambda_c, float(self.cfg.wavelength_exponent))
+            k_new = 2.0 * math.pi / lam
+            # pattern parameters follow the field with the spikes' own time constant so a
+            # noisy field does not make the lattice jitter
+            f = 1.0 - math.exp(-dt_over_tau)
+            if self.origin is None:
+                self.origin, self.k, self.mean_dir = centroid, k_new, md
+            else:
+                self.origin = self.origin + (centroid - self.origin) * f
+                self.k = self.k + (k_new - self.k) * f
+                m = self.mean_dir + (md - self.mean_dir) * f
+                self.mean_dir = m / max(np.linalg.norm(m), 1e-12)
+        else:
+            self.origin = None
+            self.k = 2.0 * math.pi / self.lambda_c
+        return self.max_height

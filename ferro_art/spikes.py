@@ -1,0 +1,289 @@
+"""Rosensweig spikes: onset, spacing law, the planform height fields and the spike state.
+
+Pure numpy closed forms (no Taichi here); the renderer's Taichi kernels
+(``ferro_art/render/spike_grid.py``, ``ferro_art/render/raymarch.py``) evaluate the same
+formulas and are tested against these twins.
+
+Physics (NOTES section 1.7 and 3, Cowley & Rosensweig 1967):
+
+* critical wavenumber of a deep layer ``k_c = sqrt(d_rho g / sigma)``, ``lambda_c = 2 pi / k_c``;
+* critical magnetization (paper eq. 16 with gamma = r0 = 1 + chi, a linear fluid)
+  ``Mc^2 = (2 / mu0) (1 + 1 / r0) sqrt(d_rho g sigma)``;
+* applied (far) field at onset ``Hc = Mc (1 + chi) / chi`` (flat layer, normal field:
+  ``H_in = H0 / (1 + chi)``, ``M = chi H_in``), i.e.
+  ``Hc^2 = 2 (1 + chi)(2 + chi) sqrt(d_rho g sigma) / (chi^2 mu0)``.
+
+Amplitude convention (eq. 15, ``C0 = beta H``). The preset's ``spikes.beta`` is read as
+"spike height per onset field, in onset wavelengths": the peak-to-trough height of the
+pattern is ``beta * lambda_c * M / Mc`` (``M / Mc = H / Hc`` for a linear fluid), so the
+eq.-15 coefficient is ``C0 / H = beta * lambda_c / (R * Hc)`` with ``R`` the raw range
+(max - min) of the planform (4.5 for eq. 14, 4 for the square pattern); see
+:func:`eq15_coefficient`.
+
+Volume: the displacement applied to the surface is ``height * (S - <S>)`` where ``S`` is the
+shaped planform in [0, 1] and ``<S>`` its mean over one lattice period, so the mean
+displacement over the spiked region is zero (the paper's mapping does not conserve volume,
+NOTES 1.11).
+"""
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+
+MU0 = 4e-7 * math.pi
+SQRT3 = math.sqrt(3.0)
+
+# Raw ranges of the planforms: eq. 14 lies in [-3/2, 3] (minimum at the honeycomb sites
+# where the three phases are 2 pi / 3 apart), the square field in [-2, 2].
+HEX_MIN, HEX_MAX = -1.5, 3.0
+SQUARE_MIN, SQUARE_MAX = -2.0, 2.0
+
+
+# --------------------------------------------------------------------------- onset
+def critical_wavenumber(d_rho: float, g: float, sigma: float) -> float:
+    """k_c = sqrt(d_rho g / sigma) in 1/m (capillary wavenumber; NOTES section 3)."""
+    return math.sqrt(d_rho * g / sigma)
+
+
+def critical_wavelength(d_rho: float, g: float, sigma: float) -> float:
+    """lambda_c = 2 pi / k_c in m (9.2 mm for a water-based fluid)."""
+    return 2.0 * math.pi / critical_wavenumber(d_rho, g, sigma)
+
+
+def critical_magnetization(rho_fluid: float, rho_outer: float, g: float, sigma: float, chi: float) -> float:
+    """Mc in A/m from eq. 16 with gamma = r0 = 1 + chi (NOTES section 1.7 / 3).
+
+    Mc^2 = (2 / mu0) (1 + 1 / r0) sqrt((rho_fluid - rho_outer) g sigma).
+    """
+    d_rho = rho_fluid - rho_outer
+    if d_rho <= 0.0 or sigma <= 0.0 or g <= 0.0:
+        raise ValueError("need rho_fluid > rho_outer, sigma > 0 and g > 0")
+    r0 = 1.0 + chi
+    return math.sqrt((2.0 / MU0) * (1.0 + 1.0 / r0) * math.sqrt(d_rho * g * sigma))
+
+
+def critical_field(rho_fluid: float, rho_outer: float, g: float, sigma: float, chi: float) -> float:
+    """Applied field at onset Hc in A/m (flat layer, normal field: Hc = Mc (1 + chi) / chi).
+
+    Equal to sqrt(2 (1+chi)(2+chi) sqrt(d_rho g sigma) / (chi^2 mu0)) (NOTES section 3).
+    """
+    if chi <= 0.0:
+        return math.inf
+    return critical_magnetization(rho_fluid, rho_outer, g, sigma, chi) * (1.0 + chi) / chi
+
+
+def spike_wavelength(M, Mc: float, lambda_c: float, exponent: float):
+    """Planform wavelength lambda = 2 pi / k at magnetization M.
+
+    Documented law lambda = lambda_c (Mc / M)^p for M >= Mc, lambda_c below (the measured
+    spacing shrinks modestly as the field grows, paper Fig. 8; p = spikes.wavelength_exponent).
+    The nearest-spike distance of the hexagonal pattern is 2 lambda / sqrt(3).
+    """
+    ratio = np.maximum(np.asarray(M, dtype=float) / Mc, 1.0)
+    out = lambda_c * ratio ** (-exponent)
+    return float(out) if np.ndim(out) == 0 else out
+
+
+# --------------------------------------------------------------------------- planforms
+def hexagonal_height(x, y, k, c0):
+    """Eq. 14: c0 [cos(k/2 (sqrt3 x + y)) + cos(k/2 (sqrt3 x - y)) + cos(k y)].
+
+    Maxima (3 c0) on a triangular lattice with nearest-peak distance 4 pi / (sqrt3 k).
+    """
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    return c0 * (np.cos(0.5 * k * (SQRT3 * x + y)) + np.cos(0.5 * k * (SQRT3 * x - y)) + np.cos(k * y))
+
+
+def square_height(x, y, k, c0):
+    """Eq. 13 with Omega = {(k, 0), (0, k)} (C1 = C2 chosen for cosines): c0 [cos(k x) + cos(k y)].
+
+    Maxima (2 c0) on a square lattice of side 2 pi / k.
+    """
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    return c0 * (np.cos(k * x) + np.cos(k * y))
+
+
+def spike_profile(s, sharpness: float = 1.5):
+    """Shape a normalised planform s in [0, 1] (1 at the peaks) into a spike profile in [0, 1].
+
+    S = (1 - sqrt(1 - s))^q. Near a peak s = 1 - c r^2, so 1 - sqrt(1 - s) = sqrt(c) r: the round
+    cosine cap becomes a cone with a sharp tip (real spikes are cone-like); q > 1 makes the
+    flanks concave and the troughs broad and flat. q = sharpness.
+    """
+    s = np.clip(np.asarray(s, dtype=float), 0.0, 1.0)
+    return (1.0 - np.sqrt(1.0 - s)) ** sharpness
+
+
+def normalised_hexagonal(x, y, k):
+    """Eq. 14 with c0 = 1 mapped linearly to [0, 1]."""
+    return (hexagonal_height(x, y, k, 1.0) - HEX_MIN) / (HEX_MAX - HEX_MIN)
+
+
+def normalised_square(x, y, k):
+    """The square field with c0 = 1 mapped linearly to [0, 1]."""
+    return (square_height(x, y, k, 1.0) - SQUARE_MIN) / (SQUARE_MAX - SQUARE_MIN)
+
+
+@functools.lru_cache(maxsize=32)
+def profile_mean(pattern: str, sharpness: float = 1.5, samples: int = 512) -> float:
+    """<S> over one lattice period (k = 1), subtracted from S so the spikes keep the volume.
+
+    hexagonal: the rectangle [0, 4 pi / sqrt3) x [0, 4 pi) is a period (two lattice sites);
+    square: [0, 2 pi)^2. Midpoint sampling of a smooth periodic function is spectrally accurate.
+    """
+    if pattern == "hexagonal":
+        lx, ly, fn = 4.0 * math.pi / SQRT3, 4.0 * math.pi, normalised_hexagonal
+    elif pattern == "square":
+        lx, ly, fn = 2.0 * math.pi, 2.0 * math.pi, normalised_square
+    else:
+        raise ValueError(pattern)
+    u = (np.arange(samples) + 0.5) / samples
+    x, y = np.meshgrid(u * lx, u * ly, indexing="ij")
+    return float(spike_profile(fn(x, y, 1.0), sharpness).mean())
+
+
+@functools.lru_cache(maxsize=32)
+def profile_max_slope(sharpness: float = 1.5, samples: int = 1024) -> float:
+    """max |grad S| / k over both planforms (bounds the spikes' slope: height * k * this)."""
+    out = 0.0
+    for fn, lx, ly in ((normalised_hexagonal, 4.0 * math.pi / SQRT3, 4.0 * math.pi),
+                       (normalised_square, 2.0 * math.pi, 2.0 * math.pi)):
+        x, y = np.meshgrid(np.linspace(0, lx, samples), np.linspace(0, ly, samples), indexing="ij")
+        S = spike_profile(fn(x, y, 1.0), sharpness)
+        gx, gy = np.gradient(S, x[:, 0], y[0])
+        out = max(out, float(np.hypot(gx, gy).max()))
+    return 1.02 * out  # 2 % for the finite-difference underestimate at the cone tip
+
+
+def square_weight(M_over_Mc, square_above: float, pattern: str = "auto", band: float = 0.15):
+    """Weight of the square pattern (0: hexagons, 1: squares).
+
+    auto: hexagons at onset, squares at high field (NOTES section 3); the switch is blended over
+    +-band (relative) around ``square_above`` so no seam appears where the field crosses it.
+    """
+    if pattern == "hexagonal":
+        return np.zeros_like(np.asarray(M_over_Mc, dtype=float))
+    if pattern == "square":
+        return np.ones_like(np.asarray(M_over_Mc, dtype=float))
+    r = np.asarray(M_over_Mc, dtype=float)
+    t = np.clip((r - square_above * (1.0 - band)) / (2.0 * band * square_above), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def planform_axes(direction):
+    """Unit axes (e1, e2) of the pattern plane normal to the spike direction d.
+
+    e1 is x projected onto the plane (y if d is nearly along x), e2 = d x e1, so for d = z
+    the pattern coordinates are (x, y).
+    """
+    d = np.asarray(direction, float)
+    d = d / np.linalg.norm(d)
+    e1 = np.array([1.0, 0.0, 0.0]) - d[0] * d
+    if np.linalg.norm(e1) < 0.3:
+        e1 = np.array([0.0, 1.0, 0.0]) - d[1] * d
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(d, e1)
+
+
+LEAN = 0.6  # fraction of the local field's deviation from the mean spike direction followed
+
+
+def lean_direction(d, n, lean: float = LEAN):
+    """Spike direction: the mean direction n plus lean times the local deviation d - n."""
+    d = np.atleast_2d(np.asarray(d, float))
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    n = np.asarray(n, float) / np.linalg.norm(n)
+    e = n + lean * (d - n)
+    return e / np.linalg.norm(e, axis=1, keepdims=True)
+
+
+def pattern_coordinates(p, d, origin, n):
+    """Planform coordinates (u, v) of points p for local spike directions d (numpy twin of the
+    march kernel): p is carried along d onto the plane through origin normal to the mean
+    direction n. Invariant along d, so the surface point b moves to b + h(u, v) d exactly.
+    """
+    p = np.atleast_2d(np.asarray(p, float))
+    d = np.atleast_2d(np.asarray(d, float))
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    n = np.asarray(n, float) / np.linalg.norm(n)
+    rel = p - np.asarray(origin, float)
+    dn = np.maximum(d @ n, 0.3)
+    pp = rel - ((rel @ n) / dn)[:, None] * d
+    e1, e2 = planform_axes(n)
+    return pp @ e1, pp @ e2
+
+
+def spike_displacement(u, v, k, height, w_square=0.0, sharpness: float = 1.5):
+    """Signed, zero-mean displacement along the field direction at planform coordinates (u, v).
+
+    height is the peak-to-trough spike height (m); the result is height (S - <S>), so a constant
+    height integrates to zero over whole periods.
+    """
+    s_hex = spike_profile(normalised_hexagonal(u, v, k), sharpness)
+    s_sq = spike_profile(normalised_square(u, v, k), sharpness)
+    m_hex = profile_mean("hexagonal", sharpness)
+    m_sq = profile_mean("square", sharpness)
+    w = np.asarray(w_square, dtype=float)
+    return height * ((1.0 - w) * (s_hex - m_hex) + w * (s_sq - m_sq))
+
+
+# --------------------------------------------------------------------------- amplitude
+MAX_HEIGHT_WAVELENGTHS = 1.0  # spikes are at most ~one onset wavelength tall (aspect limit)
+
+
+def spike_height(M, Mc: float, lambda_c: float, beta: float, cap: float = MAX_HEIGHT_WAVELENGTHS):
+    """Peak-to-trough spike height (m) at magnetization M: beta lambda_c M / Mc (eq. 15),
+    capped at cap * lambda_c (near a strong magnet eq. 15 would grow without bound)."""
+    return np.minimum(beta * lambda_c * np.asarray(M, dtype=float) / Mc, cap * lambda_c)
+
+
+def eq15_coefficient(beta: float, lambda_c: float, Hc: float, pattern: str = "hexagonal") -> float:
+    """The paper's beta in C0 = beta H (m per A/m) equivalent to the preset's beta."""
+    rng = (HEX_MAX - HEX_MIN) if pattern == "hexagonal" else (SQUARE_MAX - SQUARE_MIN)
+    return beta * lambda_c / (rng * Hc)
+
+
+# --------------------------------------------------------------------------- spike state
+def hysteresis_on(on, M, Mc: float, hysteresis: float):
+    """Switch rule: on above Mc, off below (1 - hysteresis) Mc, unchanged in between.
+
+    The Rosensweig onset is a hysteretic jump to finite-amplitude hexagons (NOTES section 3).
+    """
+    on = np.asarray(on, dtype=bool)
+    M = np.asarray(M, dtype=float)
+    return np.where(M > Mc, True, np.where(M < (1.0 - hysteresis) * Mc, False, on))
+
+
+def update_amplitude(a, target, dt: float, tau: float):
+    """First-order relaxation of the amplitude towards target over dt (exact for constant target).
+
+    a(t + dt) = target + (a - target) exp(-dt / tau); tau = 0 jumps at once.
+    """
+    a = np.asarray(a, dtype=float)
+    if tau <= 0.0:
+        return np.asarray(target, dtype=float) + 0.0 * a
+    f = math.exp(-dt / tau)
+    return target + (a - target) * f
+
+
+class SpikeState:
+    """Spike amplitude at a set of points (numpy reference of the renderer's grid state).
+
+    step(M, dt) applies :func:`hysteresis_on` then relaxes the height towards
+    :func:`spike_height` (on) or 0 (off) with time constant tau.
+    """
+
+    def __init__(self, shape, Mc: float, lambda_c: float, beta: float, tau: float, hysteresis: float):
+        self.Mc, self.lambda_c, self.beta, self.tau, self.hysteresis = Mc, lambda_c, beta, tau, hysteresis
+        self.on = np.zeros(shape, dtype=bool)
+        self.height = np.zeros(shape, dtype=float)
+
+    def step(self, M, dt: float):
+        self.on = hysteresis_on(self.on, M, self.Mc, self.hysteresis)
+        target = np.where(self.on, spike_height(M, self.Mc, self.lambda_c, self.beta), 0.0)
+        self.height = update_amplitude(self.height, target, dt, self.tau)
+        return self.height

@@ -298,7 +298,8 @@ class MagnetizationSolver:
                     my = self.my[i]
                     mz = self.mz[i]
                     r2 = dx * dx + dy * dy + dz * dz
-                    d2 = ti.max(r2, rc2)
+                    # select, not ti.max: max carries NaN handling (2 extra instructions; 7 % slower)
+                    d2 = ti.select(r2 > rc2, r2, rc2)
                     ir = ti.rsqrt(d2)
                     ir2 = ir * ir
                     ir3 = ir * ir2

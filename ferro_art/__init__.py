@@ -3,7 +3,13 @@
 Public face: :func:`load_preset`, :class:`Simulation`, :class:`PresetError`.
 Taichi is imported lazily so that ``ferro-art --help`` and preset validation stay fast.
 """
+import os as _os
+
 __version__ = "0.1.0"
+
+# Taichi prints a banner to stdout at import: stdout may carry raw video (`live --stream -`).
+_os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
+_os.environ.setdefault("TI_LOG_LEVEL", "warn")
 
 from .scene import PresetError, load_preset  # noqa: E402
 

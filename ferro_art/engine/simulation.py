@@ -187,8 +187,6 @@ class Simulation:
         while self.time < end - 1e-12:
             self.step(max_dt=end - self.time)
             n += 1
-            if n > self.scene.solver.substeps_max * max(1, int(np.ceil(seconds * 30))):
-                raise SimulationError(f"more than {n} steps for {seconds} s: time step collapsed")
         return n
 
     # ---- read-outs (numpy) ----------------------------------------------------------------

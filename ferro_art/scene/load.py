@@ -81,11 +81,13 @@ class Frozen:
 def _allowed(key: Key) -> str:
     if key.choices:
         return "one of " + ", ".join(repr(c) for c in key.choices)
-    lo = "" if key.lo is None else (f"> {key.lo:g}" if key.lo_open else f">= {key.lo:g}")
-    hi = "" if key.hi is None else f"<= {key.hi:g}"
+    fmt = (lambda v: str(int(v))) if key.kind == "int" else (lambda v: f"{v:g}")
+    lo = "" if key.lo is None else (f"> {fmt(key.lo)}" if key.lo_open else f">= {fmt(key.lo)}")
+    hi = "" if key.hi is None else f"<= {fmt(key.hi)}"
     rng = " and ".join(x for x in (lo, hi) if x)
     unit = f" {key.unit}" if key.unit else ""
-    kind = {"vec3": "3 numbers", "floats": "a list of numbers", "file": "a file path"}.get(key.kind, f"a {key.kind}")
+    kind = {"vec3": "3 numbers", "floats": "a list of numbers", "file": "a file path", "int": "an integer",
+            "float": "a number", "str": "a string", "bool": "true or false"}[key.kind]
     return kind + (f" {rng}{unit}" if rng else unit)
 
 

@@ -1,0 +1,89 @@
+"""ferro-art command line: one small function per subcommand, no physics here.
+
+Exit codes: 0 ok, 2 bad input (preset, flags, files), 3 the simulation stopped (NaN, dt collapse),
+130 interrupted (what was written so far is kept and playable).
+"""
+import argparse
+import signal
+import sys
+from pathlib import Path
+
+from . import __version__
+from .scene import PresetError, load_preset
+
+ARCH_CHOICES = ("auto", "cuda", "cpu")
+
+
+def _fail(msg: str, code: int = 2):
+    print(f"ferro-art: error: {msg}", file=sys.stderr)
+    return code
+
+
+class Interrupted(Exception):
+    pass
+
+
+def _on_signal(signum, frame):
+    raise Interrupted(signal.Signals(signum).name)
+
+
+def cmd_simulate(args) -> int:
+    scene = load_preset(args.preset)
+    from .run.offline import simulate_to_frames
+
+    out = Path(args.out)
+    fps = args.fps if args.fps else (scene.render.fps if scene.render else 30.0)
+    seconds = args.seconds if args.seconds is not None else (scene.output.seconds if scene.output else 2.0)
+    n = simulate_to_frames(scene, out, seconds=seconds, fps=fps, arch=args.arch, fmt=args.format)
+    print(f"wrote {n} frames to {out}", file=sys.stderr)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="ferro-art", description="Ferrofluid simulator for live art.")
+    p.add_argument("--version", action="version", version=f"ferro-art {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    s = sub.add_parser("simulate", help="simulate a preset and write particle frames (no renderer)")
+    s.add_argument("preset", help="preset TOML file")
+    s.add_argument("--seconds", type=float, default=None, help="simulated seconds (default: output.seconds or 2)")
+    s.add_argument("--fps", type=float, default=None, help="frames per simulated second (default: render.fps or 30)")
+    s.add_argument("--out", default="out/frames", help="output directory (default: out/frames)")
+    s.add_argument("--format", choices=("npz", "ply"), default="npz", help="frame file format")
+    s.add_argument("--arch", choices=ARCH_CHOICES, default="auto")
+    s.set_defaults(func=cmd_simulate)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return 2
+    for name in ("seconds", "fps"):
+        v = getattr(args, name, None)
+        if v is not None and not (v > 0 and v < 1e7):
+            return _fail(f"--{name} must be a positive number, got {v}")
+    old = signal.signal(signal.SIGTERM, _on_signal)
+    try:
+        return args.func(args)
+    except PresetError as e:
+        return _fail(str(e))
+    except (KeyboardInterrupt, Interrupted):
+        print("ferro-art: interrupted; output written so far is kept", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001 - the last line of defence prints a message, not a traceback
+        from .engine.simulation import SimulationError
+
+        if isinstance(e, SimulationError):
+            return _fail(f"simulation stopped: {e}", 3)
+        if isinstance(e, (OSError, ValueError)):
+            return _fail(str(e))
+        raise
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

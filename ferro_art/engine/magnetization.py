@@ -44,16 +44,18 @@ outer parallel loop over targets (one per thread on CUDA, blocks of targets per 
 inner loop over sources in tiles of ``TILE`` with float32 partial sums held in registers (no
 atomics; the per-tile partial sums bound the float32 rounding); positions and moments are
 struct-of-arrays: six 1D float32 fields, so the inner loop makes contiguous loads that LLVM
-vectorises on the CPU (8 lanes; measured 2x slower with a 2D ``(3, n)`` field). Positions are in units of the spacing and the
-``V chi / (4 pi s^3)`` factor is folded into the moments, so the loop is unit free. The i = j
-term is not branched away: with r clamped to s it is exactly ``-m_j / s^3`` and is added back
-after the loop. Flops per pair (FMA = 2, rsqrt = 1; checked against the x86 code LLVM emits:
-vsubps x3, vmulps + 2 vfmadd, vmaxps, vsqrtps + vdivps, 3 vmulps, vmulps + 2 vfmadd,
+vectorises on the CPU (8 lanes; measured 2x slower with a 2D ``(3, n)`` field). Positions
+are in units of the spacing and the ``V chi / (4 pi s^3)`` factor is folded into the
+moments, so the loop is unit free. The i = j term is not branched away: with r clamped to s
+it is exactly ``-m_j / s^3`` and is added back after the loop.
+
+Flops per pair (FMA = 2, rsqrt = 1), checked against the x86 code LLVM emits (3 vsubps,
+vmulps + 2 vfmadd for r^2, vmaxps, vsqrtps + vdivps, vmulps + 2 vfmadd for m.r, 4 vmulps,
 6 vfnmadd): 3 (difference) + 5 (r^2) + 1 (clamp) + 1 (rsqrt) + 2 (1/r^2, 1/r^3) + 5 (m.r)
 + 2 (3 m.r / r^2) + 12 (per component: s dx - m, times 1/r^3, accumulate) = 31
-(``FLOPS_PER_PAIR``). On the CPU the loop runs 8 lanes wide (ymm) and is bound by the
-divider (vsqrtps + vdivps, ~11 cycles per 8 pairs); a bit-trick rsqrt with two Newton steps
-(no divider) measured 20 % slower, so the plain ``ti.rsqrt`` stays.
+(``FLOPS_PER_PAIR``). On the CPU the loop runs 8 lanes wide (ymm, LLVM's choice) and is
+probably bound by the divider (vsqrtps + vdivps per 8 pairs); a bit-trick rsqrt with two
+Newton steps (no divider) measured 20 % slower, so the plain ``ti.rsqrt`` stays.
 """
 import math
 import time

@@ -97,7 +97,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--arch", default="auto", choices=backend.ARCHES)
     ap.add_argument("--sizes", type=int, nargs="+", default=[4096, 16384, 40960])
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=3, help="minimum repeats (best of)")
     ap.add_argument("--numpy-targets", type=int, default=1024, help="numpy subset size for N > 4096")
     args = ap.parse_args()
 
@@ -132,7 +132,8 @@ def main():
         solver._setup(xf, n, s**3, chi, s, None, None)
         got = solver.dipole_sum(h)  # compiles, fills mom
         best_k = np.inf
-        for _ in range(args.repeats):
+        # the machine is shared: best of enough repeats to fill ~1.5 s per size
+        for _ in range(max(args.repeats, min(60, int(5e9 / (float(n) * n))))):
             ti.sync()
             t = time.perf_counter()
             solver._product(n, solver._rc2, solver._cut2, False)

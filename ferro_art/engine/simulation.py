@@ -117,19 +117,33 @@ class Simulation:
         self.dt = s.solver.max_dt * 0.1
         self.stats = StepStats()
         self.wall_seconds = 0.0
+        self.profile = False  # benchmarks set True: per-stage times in self.timings (seconds, summed)
+        self.timings: dict = {}
 
     # ---- one step -------------------------------------------------------------------------
+    def _lap(self, stage):
+        """Per-stage wall time when profiling (benchmarks): sync so the GPU/CPU work is counted."""
+        if self.profile:
+            ti.sync()
+            now = _time.perf_counter()
+            self.timings[stage] = self.timings.get(stage, 0.0) + now - self._t_lap
+            self._t_lap = now
+
     def step(self, max_dt=None) -> float:
         """Advance by one adaptive time step (at most ``max_dt``); return the dt taken."""
-        t0 = _time.perf_counter()
+        t0 = self._t_lap = _time.perf_counter()
         s, p, st = self.scene, self.p, self.stats
         p.neighbours()
+        self._lap("neighbours")
         compute_density(p)
+        self._lap("density")
         if self.pressure is not None:
             self.pressure.compute_factor()
             self.pressure.divergence_solve(self.dt)  # D rho / Dt = 0 with last step's dt
+            self._lap("divergence_solve")
         _clear_and_gravity(p, self.gravity)
         self._non_pressure_forces()
+        self._lap("forces")
         vmax, amax, bad = max_speed_and_acceleration(p)
         if bad > 0:
             raise SimulationError(f"t = {self.time:.5f} s, step {self.steps}: {int(bad)} particles have NaN/Inf state; stopping")
@@ -144,6 +158,7 @@ class Simulation:
         if self.pressure is not None:
             _kick(p, dt)
             self.pressure.density_solve(dt)  # rho* = rho0
+            self._lap("pressure_solve")
             st.density_iterations = self.pressure.last["density_iterations"]
             st.divergence_iterations = self.pressure.last["divergence_iterations"]
             st.density_error = self.pressure.last["density_error"]
@@ -152,8 +167,10 @@ class Simulation:
 
             add_pressure_acceleration(p, float(self.sound_speed**2))
             _kick(p, dt)
+            self._lap("pressure_solve")
         _drift(p, dt)
         st.clamped = enforce_container(p, ti.Vector(list(map(float, self.size))), 0.25 * p.spacing)
+        self._lap("integrate")
         st.dt, st.max_speed = dt, vmax
         self.dt = dt
         self.time += dt

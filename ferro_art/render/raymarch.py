@@ -486,6 +486,19 @@ class RayMarcher:
                 v = ti.pow(ti.max(v, 0.0), 1.0 / 2.2)
                 self.out[y, x, a] = ti.cast(ti.min(v * 255.0 + 0.5, 255.0), ti.u8)
 
+    @ti.kernel
+    def _field_at(self, pts: ti.types.ndarray(dtype=ti.math.vec3, ndim=1), out: ti.types.ndarray(dtype=ti.f32, ndim=1)):
+        for i in range(pts.shape[0]):
+            f, _ = self.field(pts[i])
+            out[i] = f
+
+    def field_at(self, points) -> np.ndarray:
+        """F at points (n, 3) (m): > 0 inside the fluid, including the spikes (for tests/tools)."""
+        pts = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 3))
+        out = np.zeros(len(pts), np.float32)
+        self._field_at(pts, out)
+        return out
+
     # ------------------------------------------------------------------ python API
     def set_params(self, prm: np.ndarray):
         self.prm.from_numpy(prm.astype(np.float32))

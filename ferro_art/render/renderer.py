@@ -193,6 +193,11 @@ class Renderer:
         self._tick("readback", t0)
         return img
 
+    def reset_spikes(self):
+        """Forget the spike state (as after a long time without field)."""
+        if self.surface is not None:
+            self.spike_grid.reset()
+
     def render_numpy(self, positions, h=None, t=0.0, dt=1.0 / 30.0):
         """Convenience: positions (n, 3) and optional field h (n, 3) as numpy arrays."""
         positions = np.asarray(positions, np.float32)
@@ -211,3 +216,8 @@ class Renderer:
             self._h.from_numpy(buf)
             hf = self._h
         return self.render(self._x, n, hf, t=t, dt=dt)
+
+    def field_at(self, points) -> np.ndarray:
+        """Implicit surface function F (> 0 inside) at points (n, 3), spikes included, as of the
+        last rendered frame."""
+        return self.marcher.field_at(points)

@@ -36,6 +36,7 @@ class SpikeGrid:
     """
 
     def __init__(self, surface, Mc, lambda_c, chi, spikes_cfg, applied_field=False):
+        self.surf = surface
         self.shape = tuple(b + 1 for b in surface.block_shape)
         self.dxc = surface.dx * BLOCK
         self.Mc, self.lambda_c, self.chi = float(Mc), float(lambda_c), float(chi)
@@ -88,28 +89,36 @@ class SpikeGrid:
                     ti.atomic_add(self.hsum[I][a], ti.cast(w * hv[a] * _FIXED, ti.i64))
 
     @ti.func
-    def _w(self, I):
-        J = ti.min(ti.max(I, 0), self.n_v - 1)
-        return ti.cast(self.wsum[J], ti.f32) / _FIXED
+    def _mirror(self, J):
+        m = self.surf.n_v - 1
+        for a in ti.static(range(3)):
+            if J[a] < 0:
+                J[a] = -J[a]
+            if J[a] > m[a]:
+                J[a] = 2 * m[a] - J[a]
+        return J
 
     @ti.kernel
     def _finalize(self, w_min: ti.f32):
-        # field per node; direction flipped to the outward side: opposite to grad(weight)
+        # field per node; direction flipped to the outward side (see below)
         for I in ti.grouped(self.wsum):
             w = ti.cast(self.wsum[I], ti.f32) / _FIXED
             if w > w_min:
                 hv = ti.Vector([ti.cast(self.hsum[I][a], ti.f32) for a in range(3)]) / (_FIXED * w)
                 mag = hv.norm()
+                # inward normal from the fine fluid fraction, which mirrors at the container
+                # walls: only free surfaces have a gradient (fluid against the glass has none)
                 gw = ti.Vector([0.0, 0.0, 0.0])
+                F = I * BLOCK
                 for a in ti.static(range(3)):
-                    e = ti.Vector([1 if b == a else 0 for b in range(3)])
-                    gw[a] = self._w(I + e) - self._w(I - e)
+                    e = ti.Vector([2 if b == a else 0 for b in range(3)])
+                    gw[a] = self.surf.phi[self._mirror(F + e)] - self.surf.phi[self._mirror(F - e)]
                 d = ti.Vector([0.0, 0.0, 1.0])
                 if mag > 1e-12:
                     d = hv / mag
-                # out of the fluid: against grad(weight) where the node sees the surface; in the
+                # out of the fluid: against grad(phi) where the node sees a free surface; in the
                 # bulk (no gradient) upwards, which matches the free top surface
-                if gw.norm() > 0.05 * w:
+                if gw.norm() > 0.02:
                     if d.dot(gw) > 0.0:
                         d = -d
                 elif d[2] < 0.0:
@@ -198,8 +207,11 @@ class SpikeGrid:
                 for a in ti.static(range(3)):
                     w *= 2.0 if c[a] == 1 else 1.0
                 J = ti.min(ti.max(I + c - 1, 0), self.n_v - 1)
-                acc += w * self.dir[J]
-            self.dir_b[I] = acc.normalized(1e-12)
+                if self.valid[J] >= 1:  # far air keeps its placeholder out of the average
+                    acc += w * self.dir[J]
+            self.dir_b[I] = self.dir[I]
+            if self.valid[I] >= 1:
+                self.dir_b[I] = acc.normalized(1e-12)
         for I in ti.grouped(self.dir):
             self.dir[I] = self.dir_b[I]
 
@@ -216,6 +228,16 @@ class SpikeGrid:
                 J = ti.min(ti.max(I + c - 1, 0), self.n_v - 1)
                 acc += w * self.state_height[J]
             self.height[I] = acc / 64.0
+
+    def reset(self):
+        """Forget the spike state (all off, flat)."""
+        self.on.fill(0)
+        self.state_height.fill(0.0)
+        self.height.fill(0.0)
+        self.origin = None
+        self.k = 2.0 * math.pi / self.lambda_c
+        self.mean_dir = np.array([0.0, 0.0, 1.0])
+        self.max_height = 0.0
 
     def update(self, x, h, n, dt):
         """Deposit the field of n particles, update the spike state by dt, refresh k and origin."""

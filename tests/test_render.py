@@ -1,0 +1,252 @@
+"""Surface grid, spike state on the grid, march-time spike geometry and the renderer's output.
+
+One Renderer is shared by the tests (each Renderer instance compiles its own kernels).
+"""
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import taichi as ti
+
+from ferro_art import spikes as sp
+from ferro_art.render.camera import Camera, auto_camera
+from ferro_art.render.renderer import Renderer, estimate_spacing
+from ferro_art.render.surface import SurfaceGrid, fluid_fraction_numpy
+
+L = 0.03  # container edge (m)
+S = 0.0015  # particle spacing
+DEPTH = 0.006
+RHO, RHO_AIR, SIGMA, CHI, G = 1200.0, 1.2, 0.025, 1.0, 9.81
+MC = sp.critical_magnetization(RHO, RHO_AIR, G, SIGMA, CHI)
+LAM_C = sp.critical_wavelength(RHO - RHO_AIR, G, SIGMA)
+
+
+def pool(spacing=S, size=L, depth=DEPTH):
+    g = np.arange(spacing / 2, size, spacing)
+    gz = np.arange(spacing / 2, depth, spacing)
+    return np.stack(np.meshgrid(g, g, gz, indexing="ij"), -1).reshape(-1, 3).astype(np.float32)
+
+
+def render_cfg(**kw):
+    d = dict(width=160, height=90, fps=30.0, grid=48, camera_position=None, camera_target=None,
+             fov=40.0, light_direction=(-0.4, -0.6, 1.0), march_step=0.5, exposure=1.0)
+    d.update(kw)
+    return SimpleNamespace(**d)
+
+
+def uniform_field(n, ratio, tilt_deg=0.0):
+    """H with M = chi |H| = ratio * Mc (the renderer's default: H is the field in the fluid)."""
+    t = math.radians(tilt_deg)
+    h = np.array([math.sin(t), 0.0, math.cos(t)]) * ratio * MC / CHI
+    return np.tile(h, (n, 1)).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    P = pool()
+    spikes_cfg = SimpleNamespace(enabled=True, beta=0.3, pattern="auto", square_above=3.0,
+                                 wavelength_exponent=0.25, time_constant=0.0, hysteresis=0.1)
+    material = SimpleNamespace(rest_density=RHO, outer_density=RHO_AIR, surface_tension=SIGMA, susceptibility=CHI)
+    r = Renderer(render_cfg(), (L, L, L), len(P), spikes_cfg, material, particle_spacing=S)
+    return r, P
+
+
+def surface_height(r, x, y, z_lo=0.0, z_hi=0.02, n=4000):
+    """Highest z where F changes sign along the vertical line (x, y) (m), by dense sampling."""
+    z = np.linspace(z_lo, z_hi, n)
+    pts = np.stack([np.full(n, x), np.full(n, y), z], 1)
+    f = r.field_at(pts)
+    inside = np.nonzero(f >= 0)[0]
+    i = inside.max()
+    # linear interpolation of the crossing between samples i and i + 1
+    return z[i] + (z[i + 1] - z[i]) * f[i] / (f[i] - f[i + 1])
+
+
+def test_fluid_fraction_matches_numpy_twin():
+    rng = np.random.default_rng(3)
+    P = (rng.uniform(0.004, 0.016, (800, 3))).astype(np.float32)
+    x = ti.Vector.field(3, ti.f32, shape=len(P))
+    x.from_numpy(P)
+    g = SurfaceGrid((0.02, 0.02, 0.02), 32, 0.001, smoothing=0.8)
+    g.build(x, len(P))
+    ref = fluid_fraction_numpy(P, 0.001**3, (0.02, 0.02, 0.02), 32, 0.8 * 0.001)
+    phi = g.phi.to_numpy()
+    # fixed-point deposit: 1/65536 of a particle per corner, f32 blur: 1e-4 of the peak value
+    assert np.max(np.abs(phi - ref)) < 1e-4 * ref.max() + 1e-5
+    # volume: the blob is far from the walls, so the deposit + normalised Gaussian keeps it
+    cell = np.prod(g.dx)
+    assert phi.sum() * cell == pytest.approx(len(P) * 0.001**3, rel=1e-3)
+    # rebuilding with fewer particles leaves no stale values behind (buffers are reused)
+    g.build(x, 10)
+    ref10 = fluid_fraction_numpy(P[:10], 0.001**3, (0.02, 0.02, 0.02), 32, 0.8 * 0.001)
+    assert np.max(np.abs(g.phi.to_numpy() - ref10)) < 1e-5
+
+
+def test_flat_pool_surface_at_fluid_height(scene):
+    r, P = scene
+    r.reset_spikes()
+    r.render_numpy(P, None)
+    # a lattice-filled layer of depth DEPTH: the 1/2 level of the fraction lies at the layer top
+    # (within 5 % of a spacing: blur truncation and trilinear sampling)
+    z = surface_height(r, 0.5 * L, 0.5 * L)
+    assert z == pytest.approx(DEPTH, abs=0.05 * S)
+    # the wall mirror keeps the fluid against the glass: same level next to the wall
+    assert surface_height(r, 0.2 * S, 0.5 * L) == pytest.approx(DEPTH, abs=0.1 * S)
+
+
+def test_render_deterministic_and_not_blank(scene):
+    r, P = scene
+    r.reset_spikes()
+    H = uniform_field(len(P), 1.6)
+    a = r.render_numpy(P, H)
+    b = r.render_numpy(P, H)  # tau = 0: the state is already at its target
+    assert a.shape == (90, 160, 3) and a.dtype == np.uint8
+    assert np.array_equal(a, b)
+    assert a.std() > 20.0  # not blank
+    # the black fluid at the pool's projected centre is darker than the backdrop above the box
+    px, py = r.camera.project((0.5 * L, 0.5 * L, DEPTH))
+    fluid = a[int(py), int(px)].astype(float).mean()
+    backdrop = a[2, 2].astype(float).mean()
+    assert fluid < 0.6 * backdrop
+
+
+def test_no_spikes_below_onset_spikes_above(scene):
+    r, P = scene
+    r.reset_spikes()
+    flat = r.render_numpy(P, None)
+    z_flat = surface_height(r, 0.5 * L, 0.5 * L)
+    r.reset_spikes()
+    below = r.render_numpy(P, uniform_field(len(P), 0.8))
+    assert r.spike_grid.max_height == 0.0
+    assert np.array_equal(below, flat)  # nothing at all changes below Mc
+
+    r.reset_spikes()
+    above = r.render_numpy(P, uniform_field(len(P), 1.5))
+    assert r.spike_grid.max_height > 0.0
+    assert np.mean(np.abs(above.astype(float) - flat)) > 1.0
+    # on a pattern peak (the lattice origin: eq. 14 = 3 c0 there) the surface rises by
+    # height * (1 - <S>), height = beta lambda_c M / Mc
+    ox, oy, _ = r.spike_grid.origin
+    a = sp.spike_height(1.5 * MC, MC, LAM_C, 0.3)
+    rise = surface_height(r, ox, oy) - z_flat
+    # 5 %: trilinear sampling of the fraction and of the (uniform) height
+    assert rise == pytest.approx(a * (1.0 - sp.profile_mean("hexagonal")), rel=0.05)
+    # and the valleys (honeycomb sites) sink by height * <S>
+    k = r.spike_grid.k
+    vx, vy = ox + 2.0 * math.pi / (math.sqrt(3.0) * k), oy + 2.0 * math.pi / (3.0 * k)
+    assert sp.hexagonal_height(vx - ox, vy - oy, k, 1.0) == pytest.approx(-1.5)
+    sink = z_flat - surface_height(r, vx, vy)
+    assert sink == pytest.approx(a * sp.profile_mean("hexagonal"), rel=0.15, abs=0.02 * S)
+
+
+def test_hysteresis_on_grid_matches_numpy(scene):
+    r, P = scene
+    r.reset_spikes()
+    ref = sp.SpikeState((1,), MC, LAM_C, beta=0.3, tau=0.0, hysteresis=0.1)
+    for ratio in (0.95, 1.5, 0.95, 0.85, 0.95):
+        r.render_numpy(P, uniform_field(len(P), ratio))
+        expect = ref.step(np.array([ratio * MC]), 1 / 30)[0]
+        got = r.spike_grid.state_height.to_numpy()
+        valid = r.spike_grid.valid.to_numpy() >= 1
+        # every fluid/filled node carries the same state; fixed-point field deposit: 1e-5
+        assert np.allclose(got[valid], expect, rtol=1e-4, atol=1e-9), ratio
+
+
+def test_growth_time_constant_on_grid(scene):
+    r, P = scene
+    r.reset_spikes()
+    r.spikes_cfg.time_constant = 0.15
+    try:
+        H = uniform_field(len(P), 1.5)
+        r.render_numpy(P, H, dt=0.15)
+        target = sp.spike_height(1.5 * MC, MC, LAM_C, 0.3)
+        got = r.spike_grid.state_height.to_numpy()[r.spike_grid.valid.to_numpy() >= 1]
+        assert np.allclose(got, target * (1 - math.exp(-1.0)), rtol=1e-4)
+    finally:
+        r.spikes_cfg.time_constant = 0.0
+
+
+def test_spikes_tilt_with_inclined_field(scene):
+    r, P = scene
+    r.reset_spikes()
+    tilt = 30.0
+    r.render_numpy(P, uniform_field(len(P), 1.5, tilt))
+    sg = r.spike_grid
+    d = np.array([math.sin(math.radians(tilt)), 0.0, math.cos(math.radians(tilt))])
+    assert np.allclose(sg.mean_dir, d, atol=1e-3)
+    a = sp.spike_height(1.5 * MC, MC, LAM_C, 0.3)
+    # base points on the flat surface, away from the walls
+    rng = np.random.default_rng(0)
+    b = np.zeros((40, 3))
+    b[:, :2] = rng.uniform(0.35 * L, 0.65 * L, (40, 2))
+    r.reset_spikes()
+    r.render_numpy(P, None)
+    b[:, 2] = surface_height(r, 0.5 * L, 0.5 * L)  # flat level
+    r.reset_spikes()
+    r.render_numpy(P, uniform_field(len(P), 1.5, tilt))
+    # root of F along the line b + s d: the displaced point moves along d by h(u, v)
+    s = np.linspace(-0.5 * a, 1.2 * a, 1200)
+    u, v = sp.pattern_coordinates(b, np.tile(d, (len(b), 1)), sg.origin, sg.mean_dir)
+    expect = sp.spike_displacement(u, v, sg.k, a)
+    got = []
+    for i in range(len(b)):
+        f = r.field_at(b[i] + s[:, None] * d)
+        j = np.nonzero(f >= 0)[0].max()
+        got.append(s[j] + (s[j + 1] - s[j]) * f[j] / (f[j] - f[j + 1]))
+    got = np.array(got)
+    # 5 % of the height: trilinear fraction sampling (the cone tips are the worst)
+    assert np.max(np.abs(got - expect)) < 0.05 * a
+    # the tip apex leans: highest surface point near a peak is offset along x by tan(tilt) * rise
+    ox, oy, oz = sg.origin
+    # base of the peak at the origin's pattern coordinates: carry the origin along d onto the plane z = b
+    t0 = (b[0, 2] - oz) / d[2]
+    base_peak = np.array([ox, oy, oz]) + t0 * d
+    xs = base_peak[0] + np.linspace(-0.3, 0.6, 46) * a
+    heights = np.array([surface_height(r, x, base_peak[1], n=1500) for x in xs])
+    apex_x = xs[np.argmax(heights)]
+    lean = (apex_x - base_peak[0]) / (heights.max() - b[0, 2])
+    assert lean == pytest.approx(math.tan(math.radians(tilt)), abs=0.1)
+
+
+def test_volume_change_of_rendered_geometry(scene):
+    # spikes over a dipole below the centre: the fluid volume inside F >= 0 changes < 1 %
+    r, P = scene
+    m = np.array([0.0, 0.0, 0.25])
+    pos = np.array([0.5 * L, 0.5 * L, -0.012])
+    rel = P.astype(float) - pos
+    dist = np.linalg.norm(rel, axis=1, keepdims=True)
+    rh = rel / dist
+    H = ((3 * (rh @ m)[:, None] * rh - m) / (4 * math.pi * dist**3)).astype(np.float32)
+    n = 121
+    x = (np.arange(n) + 0.5) * L / n
+    z = (np.arange(64) + 0.5) * 0.016 / 64
+    X, Y, Z = np.meshgrid(x, x, z, indexing="ij")
+    pts = np.stack([X, Y, Z], -1).reshape(-1, 3)
+    dv = (L / n) ** 2 * (0.016 / 64)
+    r.reset_spikes()
+    r.render_numpy(P, None)
+    v_flat = (r.field_at(pts) >= 0).sum() * dv
+    r.reset_spikes()
+    r.render_numpy(P, H)
+    assert r.spike_grid.max_height > 0.3 * LAM_C * 1.0  # tall spikes present
+    v_spiked = (r.field_at(pts) >= 0).sum() * dv
+    assert v_flat == pytest.approx(L * L * DEPTH, rel=0.02)
+    assert abs(v_spiked - v_flat) / v_flat < 0.01
+
+
+def test_camera_projection_roundtrip():
+    cam = auto_camera((0.05, 0.05, 0.05), (0.025, 0.025, 0.005), 40.0, 640, 360)
+    o, d = cam.ray(123.5, 77.25)
+    px, py = cam.project(o + 0.07 * d)
+    assert px == pytest.approx(123.5, abs=1e-6) and py == pytest.approx(77.25, abs=1e-6)
+    # the container's floor corners are in view; the top ones at most 10 % outside (the 3/4
+    # view is framed at 0.9 of the farthest corner's distance so the pool is not tiny)
+    for c in np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) * 0.05:
+        px, py = cam.project(c)
+        m = 0.0 if c[2] == 0 else 0.1
+        assert -m * 640 <= px <= (1 + m) * 640 and -m * 360 <= py <= (1 + m) * 360
+
+
+def test_estimate_spacing():
+    assert estimate_spacing(pool()) == pytest.approx(S, rel=1e-3)

@@ -39,6 +39,34 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def _size(text):
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WxH, e.g. 640x360, got {text!r}") from None
+    if not (16 <= w <= 7680 and 16 <= h <= 4320) or w % 2 or h % 2:
+        raise argparse.ArgumentTypeError(f"size {w}x{h}: width 16..7680 and height 16..4320, both even (H.264)")
+    return w, h
+
+
+def cmd_render(args) -> int:
+    scene = load_preset(args.preset)
+    from .run.offline import render_to_video
+    from .run.pipeline import render_settings
+
+    fps = args.fps or render_settings(scene).fps
+    if args.frames is not None:
+        frames = args.frames
+    else:
+        seconds = args.seconds if args.seconds is not None else (scene.output.seconds if scene.output else 10.0)
+        frames = max(1, int(round(seconds * fps)))
+    out = args.out or (scene.output.path if scene.output and scene.output.path else f"media/{Path(args.preset).stem}.mp4")
+    w, h = args.size if args.size else (None, None)
+    n = render_to_video(scene, out, frames, fps, width=w, height=h, arch=args.arch, export=args.export)
+    print(f"wrote {n} frames to {out}", file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ferro-art", description="Ferrofluid simulator for live art.")
     p.add_argument("--version", action="version", version=f"ferro-art {__version__}")
@@ -52,6 +80,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--format", choices=("npz", "ply"), default="npz", help="frame file format")
     s.add_argument("--arch", choices=ARCH_CHOICES, default="auto")
     s.set_defaults(func=cmd_simulate)
+
+    r = sub.add_parser("render", help="render a preset offline to MP4 (H.264) or a PNG sequence")
+    r.add_argument("preset", help="preset TOML file")
+    r.add_argument("--out", default=None, help="output .mp4/.ts/.mkv file, or a folder (or .png) for PNG frames "
+                   "(default: output.path, else media/PRESET.mp4)")
+    g = r.add_mutually_exclusive_group()
+    g.add_argument("--frames", type=int, default=None, help="number of frames")
+    g.add_argument("--seconds", type=float, default=None, help="length in simulated seconds (default: output.seconds)")
+    r.add_argument("--size", type=_size, default=None, help="frame size WxH (default: render.width x render.height)")
+    r.add_argument("--fps", type=float, default=None, help="frames per second (default: render.fps)")
+    r.add_argument("--export", choices=("ply",), default=None, help="also write particles per frame (PLY)")
+    r.add_argument("--arch", choices=ARCH_CHOICES, default="auto")
+    r.set_defaults(func=cmd_render)
     return p
 
 
@@ -61,6 +102,8 @@ def main(argv=None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
+    if getattr(args, "frames", None) is not None and args.frames < 1:
+        return _fail(f"--frames must be at least 1, got {args.frames}")
     for name in ("seconds", "fps"):
         v = getattr(args, name, None)
         if v is not None and not (v > 0 and v < 1e7):

@@ -34,6 +34,74 @@ def write_npz(path: Path, sim) -> None:
     tmp.replace(path)
 
 
+def render_to_video(scene, out: str, frames: int, fps: float, width=None, height=None, arch="auto",
+                    export=None, progress=True, on_frame=None) -> int:
+    """Render ``frames`` frames (frame k at t = k / fps) to an MP4/TS/MKV file or a PNG folder.
+
+    Deterministic: same preset + seed + arch -> the same frames. Frame k uses the audio envelope
+    up to k / fps (frame-exact) and the track is muxed in, cut to the video's length. The MP4 is
+    fragmented, so Ctrl-C, SIGTERM or even a kill leaves a playable file holding every frame
+    written so far. ``export``: None, "ply" (particles) per frame next to the video.
+    Returns the frames written.
+    """
+    from ..controls import resolve_overrides
+    from .pipeline import Pipeline
+
+    pipe = Pipeline(scene, arch=arch, render=True, width=width, height=height, fps=fps)
+    cfg = pipe.render_cfg
+    audio = None
+    if scene.inputs is not None and scene.inputs.audio is not None:
+        from ..io.audio import AudioDriver
+
+        audio = AudioDriver(scene.inputs.audio, fps)
+    outp = Path(out)
+    png = outp.suffix == "" or outp.suffix.lower() == ".png"
+    if png:
+        import imageio.v3 as iio
+
+        folder = outp if outp.suffix == "" else outp.parent
+        folder.mkdir(parents=True, exist_ok=True)
+        sink = None
+    else:
+        from ..io.sinks import FfmpegSink
+
+        outp.parent.mkdir(parents=True, exist_ok=True)
+        sink = FfmpegSink(str(outp), cfg.width, cfg.height, fps,
+                          audio=(scene.inputs.audio.file if audio else None),
+                          duration=(frames / fps if audio else None))
+    exp_dir = None
+    if export:
+        exp_dir = (outp.parent / (outp.stem + "_particles")) if not png else folder / "particles"
+        exp_dir.mkdir(parents=True, exist_ok=True)
+    bar = Progress(frames, label="render") if progress else None
+    written = 0
+    try:
+        for k in range(frames):
+            if audio is not None:
+                i, ov = audio.override_at_frame(k)
+                pipe.sim.set_overrides(resolve_overrides(scene.magnets, pipe.sim.time, {i: ov}))
+            if k > 0:
+                pipe.sim.advance(k / fps - pipe.sim.time)
+            img = pipe.render(1.0 / fps)
+            if png:
+                iio.imwrite(folder / f"frame_{k:05d}.png", img)
+            else:
+                sink.write(img)
+            if exp_dir is not None:
+                write_ply(exp_dir / f"frame_{k:05d}.ply", pipe.sim.positions(), pipe.sim.velocities())
+            written += 1
+            if on_frame is not None:
+                on_frame(k, img, pipe)
+            if bar:
+                bar.update(written, f"t={pipe.sim.time:.2f}s")
+    finally:
+        if sink is not None:
+            sink.close()
+        if bar:
+            bar.close()
+    return written
+
+
 def simulate_to_frames(scene, out: Path, seconds: float, fps: float, arch: str = "auto", fmt: str = "npz", progress=True) -> int:
     """Simulate and write frame 0..N (N = seconds * fps) to ``out``; returns the frames written.
 

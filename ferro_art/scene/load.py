@@ -257,6 +257,18 @@ def load_preset(source: str | os.PathLike | Mapping[str, Any]) -> Frozen:
     return scene
 
 
+def section_defaults(name: str) -> Frozen:
+    """The defaults of an optional top-level section (e.g. 'render') as a record."""
+    return _section({}, SCHEMA.keys[name], name, "<defaults>", None)
+
+
+def with_changes(record: Frozen, **changes) -> Frozen:
+    """A copy of one record with some values replaced (callers validate what they pass)."""
+    d = dict(record._d)
+    d.update(changes)
+    return Frozen(d)
+
+
 def replace(scene: Frozen, **changes) -> Frozen:
     """A copy of a scene with top-level sections replaced, validated again."""
     d = scene.to_dict()

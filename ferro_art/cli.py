@@ -67,6 +67,21 @@ def cmd_render(args) -> int:
     return 0
 
 
+def cmd_live(args) -> int:
+    from .run.live import parse_hostport, run_live
+
+    for name in ("osc", "preview"):
+        v = getattr(args, name)
+        if v is not None:
+            try:
+                parse_hostport(v)
+            except ValueError as e:
+                return _fail(f"--{name}: {e}")
+    if not (0.05 <= args.render_scale <= 1.0):
+        return _fail(f"--render-scale must be in 0.05..1, got {args.render_scale}")
+    return run_live(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ferro-art", description="Ferrofluid simulator for live art.")
     p.add_argument("--version", action="version", version=f"ferro-art {__version__}")
@@ -93,6 +108,21 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--export", choices=("ply",), default=None, help="also write particles per frame (PLY)")
     r.add_argument("--arch", choices=ARCH_CHOICES, default="auto")
     r.set_defaults(func=cmd_render)
+
+    lv = sub.add_parser("live", help="real-time loop: OSC / audio drive the magnets; stream or preview the picture")
+    lv.add_argument("preset", help="preset TOML file (hot-reloaded when it changes)")
+    lv.add_argument("--osc", default=None, metavar="HOST:PORT", help="OSC input (default: [inputs.osc] of the preset; none -> no server)")
+    lv.add_argument("--preview", default=None, metavar="HOST:PORT", help="MJPEG-over-HTTP preview (/, /stream.mjpg, /stats.json), 127.0.0.1 unless a host is given")
+    lv.add_argument("--stream", default=None, metavar="URL", help="ffmpeg output: file or URL (udp://, srt://, rtmp://, .ts, .mp4), or - for raw RGB to stdout")
+    lv.add_argument("--size", type=_size, default=None, help="output size WxH (default: render size)")
+    lv.add_argument("--render-scale", type=float, default=1.0, help="internal render size as a fraction of the output (upscaled)")
+    lv.add_argument("--fps", type=float, default=None, help="target frame rate (default: render.fps)")
+    g = lv.add_mutually_exclusive_group()
+    g.add_argument("--frames", type=int, default=None, help="stop after N frames (default: run until SIGINT/SIGTERM)")
+    g.add_argument("--seconds", type=float, default=None, help="stop after S seconds of frames")
+    lv.add_argument("--stats-file", default=None, help="also write the stats JSON here once a second")
+    lv.add_argument("--arch", choices=ARCH_CHOICES, default="auto")
+    lv.set_defaults(func=cmd_live)
     return p
 
 

@@ -82,6 +82,33 @@ def cmd_live(args) -> int:
     return run_live(args)
 
 
+def cmd_report(args) -> int:
+    import importlib
+
+    from .report import KINDS
+
+    mod = importlib.import_module(KINDS[args.kind])
+    return mod.run(args)
+
+
+def _add_report_parsers(sub):
+    import importlib
+
+    from .report import KINDS
+
+    rp = sub.add_parser("report", help="error-against-run-time and stability reports (CSV, PNG, markdown)")
+    kinds = rp.add_subparsers(dest="kind", metavar="KIND", required=True)
+    for kind, modname in KINDS.items():
+        try:
+            mod = importlib.import_module(modname)
+        except ModuleNotFoundError:
+            continue  # a report not written yet is not offered
+        kp = kinds.add_parser(kind, help=(mod.__doc__ or kind).strip().splitlines()[0])
+        kp.add_argument("--arch", choices=ARCH_CHOICES, default="auto")
+        mod.add_arguments(kp)
+        kp.set_defaults(func=cmd_report)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ferro-art", description="Ferrofluid simulator for live art.")
     p.add_argument("--version", action="version", version=f"ferro-art {__version__}")
@@ -123,6 +150,8 @@ def build_parser() -> argparse.ArgumentParser:
     lv.add_argument("--stats-file", default=None, help="also write the stats JSON here once a second")
     lv.add_argument("--arch", choices=ARCH_CHOICES, default="auto")
     lv.set_defaults(func=cmd_live)
+
+    _add_report_parsers(sub)
     return p
 
 

@@ -99,6 +99,8 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
             sink.close()
         if bar:
             bar.close()
+        if written < frames:
+            print(f"render: {written} frames written to {out}", file=sys.stderr, flush=True)
     return written
 
 

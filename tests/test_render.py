@@ -240,12 +240,10 @@ def test_camera_projection_roundtrip():
     o, d = cam.ray(123.5, 77.25)
     px, py = cam.project(o + 0.07 * d)
     assert px == pytest.approx(123.5, abs=1e-6) and py == pytest.approx(77.25, abs=1e-6)
-    # the container's floor corners are in view; the top ones at most 10 % outside (the 3/4
-    # view is framed at 0.9 of the farthest corner's distance so the pool is not tiny)
-    for c in np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) * 0.05:
+    # the 3/4 view frames the lower half of the box: its corners are in view
+    for c in np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 0.5)]) * 0.05:
         px, py = cam.project(c)
-        m = 0.0 if c[2] == 0 else 0.1
-        assert -m * 640 <= px <= (1 + m) * 640 and -m * 360 <= py <= (1 + m) * 360
+        assert 0 <= px <= 640 and 0 <= py <= 360
 
 
 def test_estimate_spacing():

@@ -59,18 +59,19 @@ class Camera:
 def auto_camera(container_size, target, fov_deg: float, width: int, height: int, position=None) -> Camera:
     """A camera looking at ``target``; position None -> 3/4 view framing the whole container.
 
-    The distance is chosen so a sphere around the target through the container's farthest
-    corner (times 0.9) fits the smaller of the two fields of view.
+    The distance is chosen so a sphere around the target through the farthest corner of the
+    container's lower half fits the smaller of the two fields of view.
     """
     size = np.asarray(container_size, float)
     target = np.asarray(target, float)
     if position is None:
-        corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], float) * size
+        # frame the lower half of the box (where the fluid lies): the empty top of the glass
+        # may leave the frame, the pool should not be tiny
+        corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 0.5)], float) * size
         radius = np.max(np.linalg.norm(corners - target, axis=1))
         th = math.tan(math.radians(fov_deg) / 2.0)
         th_min = min(th, th * width / height)
-        # 0.9: the far top corners of the (empty) glass box may be cropped a little
-        dist = 0.9 * radius / math.sin(math.atan(th_min))
+        dist = radius / math.sin(math.atan(th_min))
         d = AUTO_VIEW / np.linalg.norm(AUTO_VIEW)
         position = target + dist * d
     return Camera(np.asarray(position, float), target, float(fov_deg), int(width), int(height))

@@ -53,6 +53,7 @@ P_LIP0 = 33  # safe step per unit of -(phi - 1/2) without spikes (m)
 N_PRM = 48
 
 SQRT3 = math.sqrt(3.0)
+AA_SAMPLES = 2  # extra samples at high-contrast pixels (4: the full rotated grid; 2: half the cost)
 FRESNEL_F0 = 0.05  # oil-based carrier, n ~ 1.55
 GLASS_F0 = 0.04
 
@@ -198,7 +199,9 @@ class RayMarcher:
         z = dvec[2]
         c = ti.Vector([0.0, 0.0, 0.0])
         if z >= 0.0:
-            c = ti.Vector([0.52, 0.54, 0.58]) + (ti.Vector([0.85, 0.86, 0.88]) - ti.Vector([0.52, 0.54, 0.58])) * ti.sqrt(z)
+            # dim studio walls, a little brighter towards the ceiling: the black fluid stays
+            # black and the soft-boxes give the gloss
+            c = ti.Vector([0.30, 0.31, 0.33]) + (ti.Vector([0.50, 0.51, 0.53]) - ti.Vector([0.30, 0.31, 0.33])) * ti.sqrt(z)
         else:
             c = ti.Vector([0.30, 0.29, 0.28]) * (1.0 + z * 0.5)
         return c
@@ -208,8 +211,8 @@ class RayMarcher:
         L = ti.Vector([self.prm[P_LIGHT], self.prm[P_LIGHT + 1], self.prm[P_LIGHT + 2]])
         fill = ti.Vector([-L[0], -L[1], 0.35]).normalized(1e-12)
         c = self.sky(dvec)
-        c += ti.Vector([1.0, 0.98, 0.95]) * self.softbox(dvec, L, 0.45, 0.3, 6.0)
-        c += ti.Vector([0.85, 0.9, 1.0]) * self.softbox(dvec, fill, 0.7, 0.18, 2.5)
+        c += ti.Vector([1.0, 0.98, 0.95]) * self.softbox(dvec, L, 0.45, 0.3, 8.0)
+        c += ti.Vector([0.85, 0.9, 1.0]) * self.softbox(dvec, fill, 0.7, 0.18, 4.0)
         return c
 
     @ti.func
@@ -278,14 +281,23 @@ class RayMarcher:
         tb = 0.0
         nbis = 0
         slope = 1.0
+        at_exit = 0
         while True:
             tq = t
             if mode == 0:
-                if t >= t1:
-                    break
+                if t > t1 or (t == t1 and at_exit == 0):
+                    # a long step may jump past the exit: the exit point itself is sampled once
+                    # (else grazing rays miss the fluid's rounded edge against the glass)
+                    if at_exit == 1 or t_prev >= t1:
+                        break
+                    at_exit = 1
+                    t = t1
+                tq = t
                 te = ti.min(tmax[0], ti.min(tmax[1], tmax[2]))
                 empty = self.surf.occ[b] == 0
-                if empty or t >= te:
+                if at_exit == 1:
+                    pass  # the exit sample: no block bookkeeping (the DDA may be past the box)
+                elif empty or t >= te:
                     # leave this block: step the DDA to the neighbour across the nearest face
                     if empty:
                         t = ti.max(t, te)
@@ -299,7 +311,11 @@ class RayMarcher:
                     b[ax] += sgn[ax]
                     tmax[ax] += tdel[ax]
                     if b[ax] < 0 or b[ax] >= nb[ax]:
-                        break
+                        if empty or t_prev >= t1:
+                            break
+                        # left the box from an occupied block: sample the exit point once
+                        at_exit = 1
+                        t = t1
                     continue
                 amax = self.surf.block_amp[b]  # no spike reaching this block is taller
                 slope = 1.0 + amax * self.prm[P_SLOPE]
@@ -404,7 +420,7 @@ class RayMarcher:
                 refl = d - 2.0 * d.dot(n) * n
                 # valleys between spikes see the neighbouring (black) spikes, not the sky
                 # (faded in with the height so the edge of the spiked region leaves no seam)
-                occl = 1.0 - 0.65 * (1.0 - ti.sqrt(S)) * ti.min(amp * self.prm[P_K] * 0.25, 1.0)
+                occl = 1.0 - 0.45 * (1.0 - ti.sqrt(S)) * ti.min(amp * self.prm[P_K] * 0.125, 1.0)
                 hv = (L - d).normalized(1e-12)
                 spec = ti.pow(ti.max(n.dot(hv), 0.0), 400.0) * 12.0
                 diff = ti.max(n.dot(L), 0.0) * ti.Vector([0.012, 0.009, 0.007])
@@ -437,19 +453,20 @@ class RayMarcher:
     # ------------------------------------------------------------------ kernels
     @ti.kernel
     def _shade(self, refine: ti.i32):
-        # refine 0: one sample at the pixel centre; 1: flagged pixels get 4 rotated-grid samples
-        # averaged with the centre sample. One kernel so trace() is compiled once.
+        # refine 0: one sample at the pixel centre; 1: flagged pixels get AA_SAMPLES more on a
+        # rotated grid, averaged with the centre sample. One kernel so trace() is compiled once.
         for y, x in self.img:
             nq = 1
             if refine == 1:
-                nq = 4 if self.flag[y, x] == 1 else 0
+                nq = AA_SAMPLES if self.flag[y, x] == 1 else 0
             c = ti.Vector([0.0, 0.0, 0.0])
             for q in range(nq):
                 ox = 0.0
                 oy = 0.0
                 if refine == 1:
-                    ox = 0.375 if q == 0 else (-0.125 if q == 1 else (-0.375 if q == 2 else 0.125))
-                    oy = 0.125 if q == 0 else (0.375 if q == 1 else (-0.125 if q == 2 else -0.375))
+                    # 2 samples: the diagonal pair (+-1/4, -+1/4)... of the 4-sample rotated grid
+                    ox = 0.375 if q == 0 else (-0.375 if q == 1 else (-0.125 if q == 2 else 0.125))
+                    oy = 0.125 if q == 0 else (-0.125 if q == 1 else (0.375 if q == 2 else -0.375))
                 o, d = self.camera_ray(x + 0.5 + ox, y + 0.5 + oy)
                 c += self.trace(o, d)
             if refine == 0:
@@ -457,7 +474,7 @@ class RayMarcher:
                 cc = ti.min(c * self.prm[P_EXPOSURE], 1.0)
                 self.luma[y, x] = ti.sqrt(0.3 * cc[0] + 0.59 * cc[1] + 0.11 * cc[2])  # ~display space
             elif nq > 0:
-                self.img[y, x] = (self.img[y, x] + c) / 5.0
+                self.img[y, x] = (self.img[y, x] + c) / (1.0 + nq)
 
     @ti.kernel
     def _flag(self, threshold: ti.f32):
@@ -503,7 +520,7 @@ class RayMarcher:
     def set_params(self, prm: np.ndarray):
         self.prm.from_numpy(prm.astype(np.float32))
 
-    def render(self, aa: bool = True, aa_threshold: float = 0.06):
+    def render(self, aa: bool = True, aa_threshold: float = 0.08):
         self._shade(0)
         n_aa = 0
         if aa:

@@ -83,6 +83,7 @@ class Renderer:
         self.smoothing = float(smoothing)
         self.applied_field = bool(applied_field)
         self.aa = bool(aa)
+        self.aa_threshold = 0.15  # luma difference (display space) to a neighbour that triggers AA
         self.spacing = None if particle_spacing is None else float(particle_spacing)
         self.surface = None
         self.camera = None
@@ -142,7 +143,7 @@ class Renderer:
         p[P_E2:P_E2 + 3] = e2
         p[P_NDIR:P_NDIR + 3] = sg.mean_dir
         # where spikes are the geometry's scale is the wavelength: a twentieth of it as the least step
-        p[P_STEP_SPIKE] = max(p[P_STEP], 0.05 * 2.0 * math.pi / sg.k)
+        p[P_STEP_SPIKE] = max(p[P_STEP], 0.12 * 2.0 * math.pi / sg.k)
         p[P_MEAN_HEX] = sp.profile_mean("hexagonal", SHARPNESS)
         p[P_MEAN_SQ] = sp.profile_mean("square", SHARPNESS)
         p[P_SHARP] = SHARPNESS
@@ -184,10 +185,14 @@ class Renderer:
             reach = sg.update(x_field, None, n, dt)  # no field: spikes decay
             if not self.spikes_enabled:
                 reach = 0.0
-        self.surface.dilate_blocks(reach, sg.height)
+        # spikes rise (1 - <S>) of their height along the mean direction and sink <S>; 5 % margin
+        means = (sp.profile_mean("hexagonal", SHARPNESS), sp.profile_mean("square", SHARPNESS))
+        self.surface.dilate_blocks(reach, sg.height, direction=sg.mean_dir,
+                                   up_fraction=min(1.0, 1.05 * (1.0 - min(means))),
+                                   down_fraction=min(1.0, 1.05 * max(means)))
         self.marcher.set_params(self._params())
         t0 = self._tick("spikes", t0)
-        self.last_aa_pixels = self.marcher.render(aa=self.aa)
+        self.last_aa_pixels = self.marcher.render(aa=self.aa, aa_threshold=self.aa_threshold)
         t0 = self._tick("march", t0)
         img = self.marcher.out.to_numpy()
         self._tick("readback", t0)

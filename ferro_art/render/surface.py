@@ -95,7 +95,9 @@ class SurfaceGrid:
         taps = []
         for a in range(3):
             s = self.sigma / self.dx[a]
-            r = max(1, int(math.ceil(3.0 * s)))  # 3 sigma: truncated mass < 0.3 %
+            # 3 sigma: the truncated Gaussian's side lobes would let the particle lattice show
+            # as a ripple in grazing reflections (seen at 2.5 sigma)
+            r = max(1, int(math.ceil(3.0 * s)))
             self.radius.append(r)
             taps.append(gaussian_taps(s, r))
         rmax = max(self.radius)
@@ -122,13 +124,15 @@ class SurfaceGrid:
         self.dx_v = ti.Vector(list(self.dx.astype(np.float32)))
         self.n_v = ti.Vector(list(self.shape))
         self._prev = (np.zeros(3, int), np.array(self.shape))  # region written last frame
+        self._prev_bbox = (np.zeros(3, int), np.array(self.shape))  # nodes deposited last frame
         self.region = self._prev
 
     # ------------------------------------------------------------------ kernels
     @ti.kernel
-    def _clear_mass(self):
-        for I in ti.grouped(self.mass):
-            self.mass[I] = 0
+    def _clear_mass(self, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32)):
+        # only where the last deposit wrote (its node bbox)
+        for i, j, k in ti.ndrange((lo[0], hi[0]), (lo[1], hi[1]), (lo[2], hi[2])):
+            self.mass[i, j, k] = 0
         for a in range(3):
             self.bbox[a] = 1 << 30
             self.bbox[a + 3] = -1
@@ -177,32 +181,37 @@ class SurfaceGrid:
             self.phi[i, j, k] = acc * unit
 
     @ti.kernel
-    def _blur_y(self, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32)):
+    def _blur_y(self, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32), src_lo: ti.i32, src_hi: ti.i32):
         r = self.radius_y
         for i, j, k in ti.ndrange((lo[0], hi[0]), (lo[1], hi[1]), (lo[2], hi[2])):
             acc = 0.0
             for t in range(-r, r + 1):
                 jj = self._reflect(j + t, self.n_v[1])
-                if jj >= lo[1] and jj < hi[1]:  # outside the region the true value is 0
+                if jj >= src_lo and jj < src_hi:  # the x pass left 0 outside the particles' rows
                     acc += self.taps[1, t + self.rmax] * self.phi[i, jj, k]
             self.tmp[i, j, k] = acc
 
     @ti.kernel
-    def _blur_z(self, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32)):
+    def _blur_z(self, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32), src_lo: ti.i32, src_hi: ti.i32):
         r = self.radius_z
         for i, j, k in ti.ndrange((lo[0], hi[0]), (lo[1], hi[1]), (lo[2], hi[2])):
             acc = 0.0
             for t in range(-r, r + 1):
                 kk = self._reflect(k + t, self.n_v[2])
-                if kk >= lo[2] and kk < hi[2]:
+                if kk >= src_lo and kk < src_hi:
                     acc += self.taps[2, t + self.rmax] * self.tmp[i, j, kk]
             self.phi[i, j, k] = acc
 
     @ti.kernel
-    def _block_max(self):
+    def _block_max(self, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32)):
         # max of phi over each block's nodes (corners included): trilinear phi inside a block
-        # never exceeds it, so a block with max < ISO holds no surface
-        for b in ti.grouped(self.block_max):
+        # never exceeds it, so a block with max < ISO holds no surface. Only blocks in
+        # [lo, hi) can have changed (phi is 0 outside this and last frame's region); the
+        # occupancy is reset everywhere (last frame's spike dilation).
+        for b in ti.grouped(self.occ):
+            self.occ[b] = 0
+        for b0, b1, b2 in ti.ndrange((lo[0], hi[0]), (lo[1], hi[1]), (lo[2], hi[2])):
+            b = ti.Vector([b0, b1, b2])
             m = 0.0
             for c in ti.grouped(ti.ndrange(BLOCK + 1, BLOCK + 1, BLOCK + 1)):
                 m = ti.max(m, self.phi[b * BLOCK + c])
@@ -210,13 +219,15 @@ class SurfaceGrid:
             self.occ[b] = 1 if m >= ISO else 0
 
     @ti.kernel
-    def _dilate(self, src: ti.template(), dst: ti.template(), axis: ti.template(), r: ti.i32):
-        # 1-D max filter along one axis of the block grid (separable dilation, looped)
+    def _dilate(self, src: ti.template(), dst: ti.template(), axis: ti.template(), r_minus: ti.i32, r_plus: ti.i32):
+        # 1-D max filter along one axis of the block grid (separable dilation, looped):
+        # b is reached from s = b - t for t in [-r_minus, r_plus] (displacements up to r_plus
+        # blocks along +axis, r_minus along -axis)
         for b in ti.grouped(src):
             o = src[b]
-            for t in range(-r, r + 1):
+            for t in range(-r_minus, r_plus + 1):
                 c = b
-                c[axis] += t
+                c[axis] -= t
                 if c[axis] >= 0 and c[axis] < src.shape[axis]:
                     o = ti.max(o, src[c])
             dst[b] = o
@@ -251,50 +262,74 @@ class SurfaceGrid:
 
     def build(self, x, n: int):
         """Fluid fraction from the first n positions of ti.Vector.field(3) x (m)."""
-        self._clear_mass()
+        V = lambda a: ti.Vector([int(v) for v in a])  # noqa: E731
+        self._clear_mass(V(self._prev_bbox[0]), V(self._prev_bbox[1]))
         if n > 0:
             self._deposit(x, n)
         bb = self.bbox.to_numpy()
         plo, phi_ = self._prev
-        self._zero_region(ti.Vector(list(plo)), ti.Vector(list(phi_)))
+        self._zero_region(V(plo), V(phi_))
+        shape = np.array(self.shape)
         if n <= 0 or bb[3] < 0:
             self.region = (np.zeros(3, int), np.zeros(3, int))
+            self._prev_bbox = (np.zeros(3, int), np.zeros(3, int))
         else:
-            r = np.array(self.radius) + 1
-            lo = np.maximum(bb[:3] - r, 0)
-            hi = np.minimum(bb[3:] + r + 1, np.array(self.shape))
-            lo_v, hi_v = ti.Vector(list(lo)), ti.Vector(list(hi))
+            blo, bhi = bb[:3], np.minimum(bb[3:] + 1, shape)  # nodes the deposit touched
+            self._prev_bbox = (blo, bhi)
+            r = np.array(self.radius)
+            lo = np.maximum(blo - r, 0)
+            hi = np.minimum(bhi + r, shape)
             unit = self.particle_volume / float(np.prod(self.dx)) / _FIXED
-            self._blur_x(lo_v, hi_v, unit)
-            self._blur_y(lo_v, hi_v)
-            self._blur_z(lo_v, hi_v)
+            # each pass covers only where its output can be non-zero: x spreads along x, ...
+            self._blur_x(V([lo[0], blo[1], blo[2]]), V([hi[0], bhi[1], bhi[2]]), unit)
+            self._blur_y(V([lo[0], lo[1], blo[2]]), V([hi[0], hi[1], bhi[2]]), int(blo[1]), int(bhi[1]))
+            self._blur_z(V(lo), V(hi), int(blo[2]), int(bhi[2]))
             self.region = (lo, hi)
+        # blocks touching this or last frame's region
+        ulo = np.minimum(self.region[0], plo) if self.region[1].any() else plo
+        uhi = np.maximum(self.region[1], phi_)
+        nb = np.array(self.block_shape)
+        self._block_max(V(np.clip(ulo // BLOCK - 1, 0, nb)), V(np.clip(uhi // BLOCK + 1, 0, nb)))
         self._prev = self.region
-        self._block_max()
 
-    def dilate_blocks(self, reach_m: float, height=None):
-        """Also mark blocks within reach_m (m) of an occupied block carrying spikes.
+    def dilate_blocks(self, reach_m: float, height=None, direction=None, up_fraction=1.0, down_fraction=1.0, spread=0.5):
+        """Also mark blocks that spikes from an occupied, spiked block can reach.
 
-        height: the coarse spike height field (nodes at block corners); None: dilate all.
-        The displaced surface F(p) = phi(p - h d) can only reach |h| <= reach_m outside phi.
+        The displaced surface F(p) = phi(p - h d) lies within h of the undisplaced one, along d:
+        up to up_fraction * reach_m forwards and down_fraction * reach_m backwards (the
+        zero-mean profile rises 1 - <S>, sinks <S>). direction: the mean spike direction n
+        (None: isotropic); each axis a is dilated by reach (|n_a| + spread), spread covering the
+        local lean. height: the coarse spike height (nodes at block corners); None: dilate all
+        occupied blocks. block_amp gets the largest spike height reaching each block.
         """
-        r = int(math.ceil(reach_m / (BLOCK * self.dx.min()))) if reach_m > 0 else 0
-        if r <= 0:
+        if reach_m <= 0:
             self.block_amp.fill(0.0)
             return
         if height is None:
             self._copy(self.occ, self.occ_tmp)
+            self.block_amp.fill(reach_m)
         else:
             self._mark_spiky(height)
-            self.block_amp.fill(reach_m)
-        self._dilate(self.occ_tmp, self.occ_tmp2, 0, r)
-        self._dilate(self.occ_tmp2, self.occ_tmp, 1, r)
-        self._dilate(self.occ_tmp, self.occ_tmp2, 2, r)
+        n = np.ones(3) if direction is None else np.abs(np.asarray(direction, float))
+        bs = BLOCK * self.dx
+        rr = []
+        for a in range(3):
+            ext = reach_m * min(n[a] + spread, 1.0) / bs[a]
+            fwd = int(math.ceil(ext * up_fraction))
+            bwd = int(math.ceil(ext * down_fraction))
+            if direction is not None and np.asarray(direction)[a] < 0:
+                fwd, bwd = bwd, fwd
+            if direction is None or n[a] + spread < 1.0:  # lateral: lean either way
+                fwd = bwd = max(fwd, bwd)
+            rr.append((bwd, fwd))
+        self._dilate(self.occ_tmp, self.occ_tmp2, 0, *rr[0])
+        self._dilate(self.occ_tmp2, self.occ_tmp, 1, *rr[1])
+        self._dilate(self.occ_tmp, self.occ_tmp2, 2, *rr[2])
         self._or_occ()
         if height is not None:
-            self._dilate(self.block_amp, self.amp_tmp, 0, r)
-            self._dilate(self.amp_tmp, self.block_amp, 1, r)
-            self._dilate(self.block_amp, self.amp_tmp, 2, r)
+            self._dilate(self.block_amp, self.amp_tmp, 0, *rr[0])
+            self._dilate(self.amp_tmp, self.block_amp, 1, *rr[1])
+            self._dilate(self.block_amp, self.amp_tmp, 2, *rr[2])
             self._copy(self.amp_tmp, self.block_amp)
 
     @ti.kernel

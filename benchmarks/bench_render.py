@@ -1,0 +1,77 @@
+"""Renderer benchmark: ms per stage (surface splat + blur, spikes, march + shade) per frame.
+
+    python benchmarks/bench_render.py [--arch cpu|cuda] [--frames 3] [--png DIR]
+
+Scenes (the brief): a 0.05 m cube container with a pool 0.05 x 0.05 x 0.009 m of particles on
+a lattice of spacing 1.5 mm (6534 particles) or 0.9 mm (31360 particles); without field, and
+with the field of a point dipole (m = 1 A m^2, 12 mm below the floor's centre) giving a crown of
+spikes. Resolutions 640x360 and 1280x720, render.grid 96, AA on. Each number is the minimum over
+the timed frames (after one warm-up frame that also compiles), with ti.sync() between stages.
+"""
+import argparse
+import math
+import time
+from types import SimpleNamespace
+
+import numpy as np
+
+
+def pool(spacing, size=0.05, depth=0.009):
+    g = np.arange(spacing / 2, size, spacing)
+    gz = np.arange(spacing / 2, depth, spacing)
+    return np.stack(np.meshgrid(g, g, gz, indexing="ij"), -1).reshape(-1, 3).astype(np.float32)
+
+
+def dipole_field(P, pos, m):
+    r = P.astype(float) - pos
+    d = np.linalg.norm(r, axis=1, keepdims=True)
+    rh = r / d
+    return ((3 * (rh @ m)[:, None] * rh - m) / (4 * math.pi * d**3)).astype(np.float32)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--arch", default="cpu")
+    ap.add_argument("--frames", type=int, default=3)
+    ap.add_argument("--png", default="")
+    args = ap.parse_args()
+    from ferro_art.engine import backend
+
+    arch = backend.init(args.arch)
+    import taichi as ti
+    from ferro_art.render.renderer import Renderer
+
+    spikes = SimpleNamespace(enabled=True, beta=0.3, pattern="auto", square_above=3.0,
+                             wavelength_exponent=0.25, time_constant=0.15, hysteresis=0.1)
+    print(f"arch {arch}; ms per frame (min of {args.frames})")
+    print(f"{'particles':>9} {'size':>9} {'field':>6} {'surface':>8} {'spikes':>7} {'march':>7} {'readback':>8} {'total':>7} {'aa px':>6}")
+    for spacing in (0.0015, 0.0009):
+        P = pool(spacing)
+        H = dipole_field(P, np.array([0.025, 0.025, -0.012]), np.array([0.0, 0.0, 1.0]))
+        for w, h in ((640, 360), (1280, 720)):
+            cfg = SimpleNamespace(width=w, height=h, fps=30.0, grid=96, camera_position=None, camera_target=None,
+                                  fov=40.0, light_direction=(-0.4, -0.6, 1.0), march_step=0.5, exposure=1.0)
+            r = Renderer(cfg, (0.05, 0.05, 0.05), len(P), spikes, None, particle_spacing=spacing)
+            for field in (None, H):
+                r.reset_spikes()
+                r.profile = False
+                r.render_numpy(P, field, dt=10.0)  # warm-up (compile); dt >> tau: spikes grown
+                r.profile = True
+                rows = []
+                for _ in range(args.frames):
+                    t0 = time.perf_counter()
+                    img = r.render_numpy(P, field, dt=1 / 30)
+                    ti.sync()
+                    rows.append(dict(r.timings, total=(time.perf_counter() - t0) * 1e3))
+                best = {k: min(row[k] for row in rows) for k in rows[0]}
+                tag = "none" if field is None else "dipole"
+                print(f"{len(P):>9} {w:>4}x{h:<4} {tag:>6} {best['surface']:8.1f} {best['spikes']:7.1f} "
+                      f"{best['march']:7.1f} {best['readback']:8.1f} {best['total']:7.1f} {r.last_aa_pixels:>6}")
+                if args.png:
+                    import imageio.v3 as iio
+
+                    iio.imwrite(f"{args.png}/bench_{len(P)}_{w}x{h}_{tag}.png", img)
+
+
+if __name__ == "__main__":
+    main()

@@ -67,6 +67,7 @@ class RayMarcher:
         self.prm = ti.field(ti.f32, shape=N_PRM)
         self.img = ti.Vector.field(3, ti.f32, shape=(self.height, self.width))
         self.luma = ti.field(ti.f32, shape=(self.height, self.width))
+        self.depth = ti.field(ti.f32, shape=(self.height, self.width))
         self.flag = ti.field(ti.i32, shape=(self.height, self.width))
         self.out = ti.field(ti.u8, shape=(self.height, self.width, 3))
         self.size_v = ti.Vector(list(np.asarray(surface.size, np.float32)))
@@ -348,20 +349,22 @@ class RayMarcher:
                 else:
                     ta = tq
                 nbis += 1
-                if nbis == 7:  # bisection error: step / 128
+                if nbis == 6:  # bisection error: step / 64
                     hit = tb
                     break
         return hit
 
     @ti.func
     def normal_at(self, p, h):
+        # tetrahedral differences: 4 evaluations of F instead of 6 central differences (the
+        # gradient up to O(h^2) all the same), looped so field() is inlined once
         g = ti.Vector([0.0, 0.0, 0.0])
-        for q in range(6):  # looped, not unrolled: one inlined copy of field()
-            a = q // 2
-            s = 1.0 - 2.0 * (q % 2)
-            e = ti.Vector([1.0 if a == 0 else 0.0, 1.0 if a == 1 else 0.0, 1.0 if a == 2 else 0.0])
-            v, _ = self.field(p + s * h * e)
-            g += s * v * e
+        for q in range(4):
+            e = ti.Vector([1.0 if (q == 0 or q == 3) else -1.0,
+                           1.0 if (q == 2 or q == 3) else -1.0,
+                           1.0 if (q == 1 or q == 3) else -1.0])
+            v, _ = self.field(p + h * e)
+            g += v * e
         return (-g).normalized(1e-12)
 
     @ti.func
@@ -398,6 +401,7 @@ class RayMarcher:
 
     @ti.func
     def trace(self, o, d):
+        """(colour, distance to the fluid or -1)."""
         L = ti.Vector([self.prm[P_LIGHT], self.prm[P_LIGHT + 1], self.prm[P_LIGHT + 2]])
         zero = ti.Vector([0.0, 0.0, 0.0])
         c = self.backdrop(d)
@@ -405,6 +409,7 @@ class RayMarcher:
             tf = -o[2] / d[2]
             c = self.floor_color(o + tf * d)
         t0, t1 = self.box_hit(o, d, zero, self.size_v)
+        hit = -1.0
         if t1 > ti.max(t0, 0.0):
             t0 = ti.max(t0, 0.0)
             hit = self.march(o, d, t0, t1)
@@ -436,7 +441,7 @@ class RayMarcher:
             nf0, dw0 = self.face_normal(pf)
             if dw0 < 1e-6 * self.size_v.max() + 1e-9 and pf[2] > 0.0:
                 c = self.glass(c, pf, d, nf0, t0)
-        return c
+        return c, hit
 
     @ti.func
     def camera_ray(self, px, py):
@@ -468,7 +473,10 @@ class RayMarcher:
                     ox = 0.375 if q == 0 else (-0.375 if q == 1 else (-0.125 if q == 2 else 0.125))
                     oy = 0.125 if q == 0 else (-0.125 if q == 1 else (0.375 if q == 2 else -0.375))
                 o, d = self.camera_ray(x + 0.5 + ox, y + 0.5 + oy)
-                c += self.trace(o, d)
+                cq, tq = self.trace(o, d)
+                c += cq
+                if refine == 0:
+                    self.depth[y, x] = tq
             if refine == 0:
                 self.img[y, x] = c
                 cc = ti.min(c * self.prm[P_EXPOSURE], 1.0)
@@ -477,16 +485,27 @@ class RayMarcher:
                 self.img[y, x] = (self.img[y, x] + c) / (1.0 + nq)
 
     @ti.kernel
-    def _flag(self, threshold: ti.f32):
+    def _flag(self, threshold: ti.f32, depth_jump: ti.f32):
+        # supersample where the image has an edge: the fluid's silhouette or a spike in front
+        # of the surface behind it (depth jump, or fluid next to no fluid), or a strong
+        # brightness step (glass edges). Smooth highlights on a continuous surface are left
+        # alone: they are not aliased and would cost the most expensive rays twice.
         self.n_aa[None] = 0
         for y, x in self.luma:
             m = self.luma[y, x]
+            t = self.depth[y, x]
             diff = 0.0
+            edge = 0
             for q in range(4):
                 yy = ti.min(ti.max(y + (q == 0) - (q == 1), 0), self.height - 1)
                 xx = ti.min(ti.max(x + (q == 2) - (q == 3), 0), self.width - 1)
                 diff = ti.max(diff, ti.abs(self.luma[yy, xx] - m))
-            f = 1 if diff > threshold else 0
+                tn = self.depth[yy, xx]
+                if (tn < 0.0) != (t < 0.0):
+                    edge = 1
+                elif t > 0.0 and ti.abs(tn - t) > depth_jump * t:
+                    edge = 1
+            f = 1 if (diff > threshold or edge == 1) else 0
             self.flag[y, x] = f
             if f == 1:
                 ti.atomic_add(self.n_aa[None], 1)
@@ -520,11 +539,11 @@ class RayMarcher:
     def set_params(self, prm: np.ndarray):
         self.prm.from_numpy(prm.astype(np.float32))
 
-    def render(self, aa: bool = True, aa_threshold: float = 0.08):
+    def render(self, aa: bool = True, aa_threshold: float = 0.25, depth_jump: float = 0.02):
         self._shade(0)
         n_aa = 0
         if aa:
-            self._flag(aa_threshold)
+            self._flag(aa_threshold, depth_jump)
             n_aa = int(self.n_aa[None])
             if n_aa > 0:
                 self._shade(1)

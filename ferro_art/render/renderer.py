@@ -83,7 +83,8 @@ class Renderer:
         self.smoothing = float(smoothing)
         self.applied_field = bool(applied_field)
         self.aa = bool(aa)
-        self.aa_threshold = 0.15  # luma difference (display space) to a neighbour that triggers AA
+        self.aa_threshold = 0.25  # luma step (display space) to a neighbour that triggers AA
+        self.aa_depth_jump = 0.02  # relative jump of the fluid's distance that triggers AA
         self.spacing = None if particle_spacing is None else float(particle_spacing)
         self.surface = None
         self.camera = None
@@ -192,7 +193,8 @@ class Renderer:
                                    down_fraction=min(1.0, 1.05 * max(means)))
         self.marcher.set_params(self._params())
         t0 = self._tick("spikes", t0)
-        self.last_aa_pixels = self.marcher.render(aa=self.aa, aa_threshold=self.aa_threshold)
+        self.last_aa_pixels = self.marcher.render(aa=self.aa, aa_threshold=self.aa_threshold,
+                                                   depth_jump=self.aa_depth_jump)
         t0 = self._tick("march", t0)
         img = self.marcher.out.to_numpy()
         self._tick("readback", t0)

@@ -2,7 +2,9 @@
 
 - CFL:           dt <= cfl * h / v_max          (a particle moves less than a fraction of h)
 - acceleration:  dt <= 0.25 sqrt(h / a_max)     (Monaghan 1992; a_max of non-pressure forces)
-- viscosity:     dt <= 0.125 h^2 / nu           (explicit diffusion)
+- viscosity:     dt <= 0.125 l^2 / nu, l = h/2  (explicit diffusion; l is the smoothing length, half
+                 the cubic spline's support h: with h itself the limit was 4x too large and a
+                 viscous pool (nu = 5e-3, presets/stress/viscosity_x1000) blew up in 15 steps)
 - capillary:     dt <= sqrt(rho0 dx^3 / (2 pi sigma))  (Brackbill 1992)
 - sound (WCSPH): dt <= cfl * h / (c + v_max)
 - the preset's max_dt.
@@ -37,7 +39,9 @@ def choose_dt(solver, material, h, dx, vmax, amax, sound_speed=0.0):
     if amax > 0:
         lim["acceleration"] = 0.25 * math.sqrt(h / amax)
     if material.viscosity > 0:
-        lim["viscosity"] = 0.125 * h * h / material.viscosity
+        # Monaghan's 0.125 l^2 / nu is for the smoothing length l = h / 2 of the cubic spline (h = support);
+        # measured: 0.05 h^2/nu still diverged, 0.03 h^2/nu held (stability report, viscosity_x1000)
+        lim["viscosity"] = 0.125 * (0.5 * h) ** 2 / material.viscosity
     if material.surface_tension > 0 and material.surface_tension_model != "none":
         lim["capillary"] = math.sqrt(material.rest_density * dx**3 / (2 * math.pi * material.surface_tension))
     name = min(lim, key=lim.get)

@@ -1,7 +1,7 @@
 """Explicit viscosity from the SPH Laplacian of velocity (Monaghan 2005 / Bender's form).
 
 a_i = 2 (d+2) nu sum_j V_j/rho_j (v_ij . x_ij) / (|x_ij|^2 + 0.01 h^2) grad W_ij, d = 3;
-boundary particles count as fluid at rest (no-slip). It is stable for dt <= 0.125 h^2 / nu
+boundary particles count as fluid at rest (no-slip). It is stable for dt <= 0.125 (h/2)^2 / nu, h/2 the smoothing length
 (the time-step limit in timestep.py).
 """
 import taichi as ti

@@ -1,23 +1,24 @@
 """Ray marcher and shading: black glossy ferrofluid in a glass box on a studio floor (Taichi).
 
 Surface: ``F(p) = phi(p - h(p) d(p)) - 1/2`` where ``phi`` is the fluid fraction grid
-(``surface.py``), ``d`` the outward field direction and ``h`` the zero-mean procedural spike
+(``surface.py``), ``d`` the outward spike direction and ``h`` the zero-mean procedural spike
 displacement (``ferro_art.spikes``: eq. 14 hexagons or the eq.-13 square pattern, sharpened to
-cones). Because the pattern coordinates (u, v) are taken in the plane normal to ``d``, moving
-along ``d`` does not change them, so a point of the flat surface is carried exactly to
-``p + h d``: spikes stand along the field lines (paper section 3.3).
+cones). The pattern coordinates (u, v) are those of p carried along ``d`` onto the plane normal
+to the mean spike direction, so they do not change along ``d`` and a point b of the flat
+surface goes exactly to ``b + h d``: spikes stand along the field (paper section 3.3).
 
-March: empty blocks (``SurfaceGrid.occ``) are skipped whole; inside occupied blocks the step is
-the larger of ``march_step`` cells and a safe distance from the Lipschitz bound of ``F``
-(a Gaussian-smoothed fraction has |grad phi| <= 1 / (sigma sqrt(2 pi)), spikes multiply it by
-at most 1 + slope); the first sign change is refined by bisection and the normal taken by
-central differences.
+March: blocks of 4^3 cells are walked with a 3-D DDA and empty ones (``SurfaceGrid.occ``)
+skipped; inside occupied blocks the step is the larger of ``march_step`` cells (a fixed
+fraction of the wavelength where spikes are) and the safe distance from the Lipschitz bound of
+``F`` (a Gaussian-smoothed fraction has |grad phi| <= 1 / (sigma sqrt(2 pi)); spikes multiply
+it by at most 1 + slope); the first sign change is refined by bisection, the normal taken by
+tetrahedral differences.
 
 Shading (the paper renders specular reflection only; real ferrofluid is black): Schlick
-Fresnel reflection of a procedural studio (sky gradient, a soft-box on the key light and a
-fill soft-box), a sharp highlight of the key light, a trace of brown diffuse, and occlusion in
-the spike valleys. Pixels whose neighbours differ in brightness are supersampled (4 rotated
-grid samples): spike tips and silhouettes are smoothed at a fraction of the cost of full AA.
+Fresnel reflection of a procedural studio (dim walls, a soft-box on the key light and a fill
+soft-box), a sharp highlight of the key light, a trace of brown diffuse, and occlusion in the
+spike valleys. Pixels on an edge (silhouette, a spike in front of the surface behind it, or a
+strong brightness step) get 2 more rotated-grid samples.
 """
 import math
 
@@ -43,7 +44,7 @@ P_SQ_ABOVE = 28
 P_SQ_BAND = 29
 P_PATTERN = 30  # 0 auto, 1 hexagonal, 2 square
 P_EDGE = 31  # glass edge half-width per unit distance (m/m)
-P_AA = 32  # 1: adaptive supersampling on
+P_AA = 32  # 1: adaptive supersampling on (informational; RayMarcher.render(aa=...) decides)
 P_SLOPE = 34  # spike slope per unit height: 1.2 k max|grad S|
 P_E1 = 35  # 35-37 planform axes, normal to the mean spike direction
 P_E2 = 38  # 38-40
@@ -110,14 +111,6 @@ class RayMarcher:
         # spikes.spike_profile with q = 1.5 (t sqrt t is cheaper than pow)
         t = 1.0 - ti.sqrt(ti.max(1.0 - ti.min(ti.max(s, 0.0), 1.0), 0.0))
         return t * ti.sqrt(t)
-
-    @ti.func
-    def spike_amplitude(self, p):
-        a = 0.0
-        if self.prm[P_SPIKES] > 0.5:
-            i, f = self.coarse_coords(p)
-            a = self.coarse_lerp(self.sg.height, i, f)
-        return a
 
     @ti.func
     def spike_disp(self, p):
@@ -340,7 +333,7 @@ class RayMarcher:
                     t_prev = t
                     # slope bound of F: spikes reaching this block are <= amax tall and their
                     # flanks rise at most amax k max|grad S| (P_SLOPE = 1.2 k max|grad S|)
-                    # (inside spikes the smallest step is a twentieth of a wavelength: P_STEP_SPIKE)
+                    # (where spikes are, the smallest step is a fixed fraction of the wavelength)
                     smin = step_min if slope == 1.0 else self.prm[P_STEP_SPIKE]
                     t += ti.max(smin, -f * lip / slope)
             else:

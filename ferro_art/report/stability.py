@@ -1,0 +1,278 @@
+"""Stability report: stiff and extreme scenes (presets/stress) run with checks.
+
+Each case is one preset. It is loaded (a value outside the schema is *refused* with the loader's
+PresetError, naming the key), then stepped N times with the adaptive time step, checking after every
+step:
+
+- no NaN/Inf in positions, velocities, densities (a SimulationError is a clean stop: *failed*);
+- no particle outside the container [0, size];
+- the maximum speed stays below ``speed_bound`` and the kinetic energy below ``energy_bound``:
+  without magnets no energy may appear that was not released as potential energy, so
+  KE(t) <= PE(0) - PE(t) + sigma * A0 + 0.02 M |g| Lz (A0: initial fluid surface area, the most
+  surface energy surface tension can release; 2 % of the potential energy scale for the
+  discretisation). With magnets the Kelvin acceleration is capped at kelvin_force_max * g, so a
+  particle gains at most (a_cap + |g|) * L (L the container diagonal) per unit mass crossing the box:
+  KE <= M (a_cap + |g|) L. Speeds: free fall (plus the capped Kelvin push) over L from rest,
+  plus twice the capillary wave speed at the particle scale sqrt(2 pi sigma / (rho0 dx)) (what surface
+  tension alone drives): v <= 2 sqrt(2 (a + |g|) L) + 2 v_cap + 0.1 m/s (factor 2: generous, a blow-up
+  detector);
+- density error: the mean compression mean(max(rho/rho0 - 1, 0)) over particles with >= 8 fluid
+  neighbours (spray and lone particles on a wall are left free by the pressure solver by design) stays below 0.05 after the first
+  10 % of the steps (an initially overlapping scene starts compressed), and the brief's
+  mean |rho/rho0 - 1| (which counts the free-surface deficit, ~0.1-0.7 for small scenes) is reported.
+
+Nothing heavy is imported at module import time (the CLI lists reports by importing them).
+"""
+import csv
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+DEFAULT_DIR = "presets/stress"
+DEFAULT_STEPS = 200
+QUICK_STEPS = 40
+COMPRESSION_BOUND = 0.05  # mean positive density error after the start; DFSPH's own tolerance is 5e-4
+ENERGY_DISCRETISATION = 0.02  # of M |g| Lz: SPH energy is not exactly conserved (kernel, clamp)
+
+COLUMNS = [
+    "case", "n", "steps", "sim_time", "dt_min", "dt_mean", "dt_max", "dt_limits", "max_speed", "speed_bound",
+    "max_ke", "energy_bound", "max_density_error", "max_compression", "wall_s", "status", "reason",
+]
+
+
+@dataclass
+class CaseResult:
+    case: str
+    n: int = 0
+    steps: int = 0
+    sim_time: float = 0.0
+    dt_min: float = math.nan
+    dt_mean: float = math.nan
+    dt_max: float = math.nan
+    dt_limits: str = ""  # which limits set dt, with counts: "cfl:120 max_dt:80"
+    max_speed: float = math.nan
+    speed_bound: float = math.nan
+    max_ke: float = math.nan
+    energy_bound: float = math.nan  # the largest allowed KE seen (it moves with the PE released)
+    max_density_error: float = math.nan  # max over steps of mean |rho/rho0 - 1|
+    max_compression: float = math.nan  # max over steps (after 10 %) of mean max(rho/rho0 - 1, 0)
+    wall_s: float = 0.0
+    status: str = "ok"  # ok / refused / failed
+    reason: str = ""
+    requested_max_dt: float = math.nan
+    dt_trace: list = field(default_factory=list, repr=False)
+
+    def row(self):
+        d = asdict(self)
+        return {k: d[k] for k in COLUMNS}
+
+
+def _fluid_surface_area(scene):
+    """Sum of the fluid blocks' surface areas (an upper bound of the initial free surface)."""
+    a = 0.0
+    for b in scene.fluid:
+        e = [b.max[i] - b.min[i] for i in range(3)]
+        a += 2 * (e[0] * e[1] + e[1] * e[2] + e[0] * e[2])
+    return a
+
+
+def run_case(source, steps=DEFAULT_STEPS, arch="cpu", name=None) -> CaseResult:
+    """Load and run one stress case (a preset path or dict) for ``steps`` steps, with the checks above."""
+    import numpy as np
+
+    from ..scene import PresetError, load_preset
+
+    name = name or (Path(source).stem if not isinstance(source, dict) else "<dict>")
+    res = CaseResult(case=name)
+    try:
+        scene = load_preset(source)
+    except PresetError as e:
+        res.status, res.reason = "refused", str(e)
+        return res
+
+    from ..engine.simulation import Simulation, SimulationError
+
+    t0 = time.perf_counter()
+    res.requested_max_dt = scene.solver.max_dt
+    try:
+        sim = Simulation(scene, arch=arch)
+    except SimulationError as e:
+        res.status, res.reason = "failed", f"setup: {e}"
+        return res
+    res.n = sim.n
+    size = np.asarray(scene.container.size, float)
+    g = float(np.linalg.norm(scene.solver.gravity))
+    diag = float(np.linalg.norm(size))
+    mass = sim.particle_mass * sim.n
+    has_magnets = bool(scene.magnets)
+    a_cap = scene.magnetization.kelvin_force_max * 9.81 if has_magnets else 0.0
+    # capillary wave speed at the particle scale, sqrt(2 pi sigma / (rho0 dx)): what surface tension alone can drive
+    v_cap = math.sqrt(2 * math.pi * scene.material.surface_tension / (scene.material.rest_density * scene.particles.spacing))
+    res.speed_bound = 2.0 * math.sqrt(2.0 * (a_cap + g) * diag) + 2.0 * v_cap + 0.1
+    surface_energy = scene.material.surface_tension * _fluid_surface_area(scene)
+    e_tol = surface_energy + ENERGY_DISCRETISATION * mass * max(g, 9.81) * size[2]
+    pe0 = sim.potential_energy()
+
+    dts, limits = [], {}
+    vmax = ke_max = err_max = comp_max = 0.0
+    bound_seen = 0.0
+    settle = max(1, steps // 10)
+    problem = ""
+    for k in range(steps):
+        try:
+            dt = sim.step()
+        except SimulationError as e:
+            problem = str(e)
+            break
+        dts.append(dt)
+        lim = sim.stats.dt_limit
+        limits[lim] = limits.get(lim, 0) + 1
+        x, v, rho = sim.positions(), sim.velocities(), sim.densities() / sim.p.rho0
+        if not (np.isfinite(x).all() and np.isfinite(v).all() and np.isfinite(rho).all()):
+            problem = f"step {k}: NaN/Inf in the particle state"
+            break
+        if (x < -1e-6).any() or (x > size + 1e-6).any():
+            out = int(((x < -1e-6) | (x > size + 1e-6)).any(axis=1).sum())
+            problem = f"step {k}: {out} particles outside the container"
+            break
+        speed = float(np.sqrt((v.astype(np.float64) ** 2).sum(1)).max())
+        vmax = max(vmax, speed)
+        ke = sim.kinetic_energy()
+        ke_max = max(ke_max, ke)
+        if has_magnets:
+            bound = mass * (a_cap + g) * diag
+        else:
+            bound = max(pe0 - sim.potential_energy(), 0.0) + e_tol
+        bound_seen = max(bound_seen, bound)
+        err_max = max(err_max, float(np.abs(rho - 1.0).mean()))
+        # particles inside the fluid (>= 8 fluid neighbours): spray and lone particles on a wall are
+        # left free by the pressure solver by design (DFSPH's spray rule), so not counted
+        nb, cnt = sim.p.grid.nb.to_numpy()[: sim.n], sim.p.grid.nb_count.to_numpy()[: sim.n]
+        full = ((nb < sim.n) & (np.arange(nb.shape[1]) < cnt[:, None])).sum(1) >= 8
+        if k >= settle and full.any():
+            comp_max = max(comp_max, float(np.maximum(rho[full] - 1.0, 0.0).mean()))
+        if speed > res.speed_bound:
+            problem = f"step {k}: max speed {speed:.3g} m/s above the bound {res.speed_bound:.3g} m/s"
+            break
+        if ke > bound:
+            what = "M (a_cap + g) L" if has_magnets else "PE released + surface energy + 2 %"
+            problem = f"step {k}: kinetic energy {ke:.3g} J above {what} = {bound:.3g} J"
+            break
+    res.wall_s = time.perf_counter() - t0
+    res.steps = len(dts)
+    res.sim_time = float(sim.time)
+    res.dt_trace = dts
+    if dts:
+        res.dt_min, res.dt_mean, res.dt_max = float(min(dts)), float(np.mean(dts)), float(max(dts))
+    res.dt_limits = " ".join(f"{k}:{v}" for k, v in sorted(limits.items(), key=lambda kv: -kv[1]))
+    res.max_speed, res.max_ke, res.energy_bound = vmax, ke_max, bound_seen
+    res.max_density_error, res.max_compression = err_max, comp_max
+    if not problem and comp_max > COMPRESSION_BOUND:
+        problem = f"mean compression {comp_max:.3g} above {COMPRESSION_BOUND}"
+    if problem:
+        res.status, res.reason = "failed", problem
+    return res
+
+
+def run_all(preset_dir=DEFAULT_DIR, steps=DEFAULT_STEPS, arch="cpu", progress=None):
+    paths = sorted(Path(preset_dir).glob("*.toml"))
+    out = []
+    for p in paths:
+        r = run_case(p, steps=steps, arch=arch)
+        out.append(r)
+        if progress:
+            progress(r)
+    return out
+
+
+def _fmt(v):
+    if isinstance(v, float):
+        return "" if math.isnan(v) else f"{v:.4g}"
+    return str(v)
+
+
+def format_table(results, markdown=False):
+    cols = ["case", "n", "steps", "dt_min", "dt_mean", "dt_max", "max_speed", "max_ke", "energy_bound",
+            "max_density_error", "max_compression", "wall_s", "status", "reason"]
+    rows = [[_fmt(getattr(r, c)) for c in cols] for r in results]
+    if markdown:
+        lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+        lines += ["| " + " | ".join(x.replace("|", "/") for x in row) + " |" for row in rows]
+        return "\n".join(lines)
+    w = [max(len(c), *(len(r[i]) for r in rows)) if rows else len(c) for i, c in enumerate(cols[:-1])]
+    fmt = lambda row: "  ".join(x.ljust(w[i]) for i, x in enumerate(row[:-1])) + "  " + row[-1]  # noqa: E731
+    return "\n".join([fmt(cols)] + [fmt(r) for r in rows])
+
+
+def write_outputs(results, out_dir, command, machine):
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "stability.csv", "w", newline="") as f:
+        wr = csv.DictWriter(f, fieldnames=COLUMNS)
+        wr.writeheader()
+        for r in results:
+            wr.writerow({k: _fmt(v) for k, v in r.row().items()})
+    md = [
+        "# Stability report: stiff and extreme cases",
+        "",
+        f"Regenerate: `{command}`",
+        "",
+        f"Machine: {machine}. Presets: `presets/stress/*.toml` (each file's first line says what it stresses).",
+        "",
+        "Status: **ok** = all checks held for every step; **refused** = the preset loader rejected a value "
+        "outside the schema (reason = its message, naming the key); **failed** = a check broke or the "
+        "engine stopped with a SimulationError (reason says which). Exit code is non-zero if any case failed.",
+        "",
+        "Checks after every step (bounds in `ferro_art/report/stability.py`): finite state; every particle in "
+        "the container; max speed <= 2 sqrt(2 (a_cap + g) L) + 2 sqrt(2 pi sigma / (rho0 dx)) + 0.1 m/s; without magnets "
+        "KE <= PE released + sigma A0 + 0.02 M g Lz (no energy from nowhere), with magnets "
+        "KE <= M (a_cap + g) L (a_cap = kelvin_force_max g, L the container diagonal); mean compression "
+        f"mean(max(rho/rho0 - 1, 0)) over particles with >= 8 fluid neighbours <= {COMPRESSION_BOUND} after the first 10 % of steps. "
+        "`max_density_error` is the max over steps of mean |rho/rho0 - 1| (it includes the free-surface "
+        "deficit, large for tiny scenes). `energy_bound` is the largest bound value seen. Times in s, "
+        "energies in J, speeds in m/s.",
+        "",
+        format_table(results, markdown=True),
+        "",
+        "Time-step limits that set dt (counts of steps):",
+        "",
+    ]
+    md += [f"- {r.case}: {r.dt_limits or '-'}" for r in results]
+    (out / "stability.md").write_text("\n".join(md) + "\n")
+
+
+def add_arguments(parser):
+    parser.add_argument("preset_dir", nargs="?", default=DEFAULT_DIR, help="folder of stress presets (*.toml)")
+    parser.add_argument("--out", default="docs/stability", help="where stability.csv and stability.md go")
+    parser.add_argument("--steps", type=int, default=None, help=f"steps per case (default {DEFAULT_STEPS})")
+    parser.add_argument("--quick", action="store_true", help=f"{QUICK_STEPS} steps per case")
+
+
+def run(args) -> int:
+    import platform
+    import sys
+
+    from ..engine import backend
+
+    steps = args.steps or (QUICK_STEPS if args.quick else DEFAULT_STEPS)
+    if not Path(args.preset_dir).is_dir():
+        print(f"stability: preset folder not found: {args.preset_dir}", file=sys.stderr)
+        return 2
+    arch = backend.init(getattr(args, "arch", "auto"))
+    print(f"stability: {args.preset_dir}, {steps} steps per case, arch {arch}", flush=True)
+    results = run_all(args.preset_dir, steps, arch, progress=lambda r: print(
+        f"  {r.case}: {r.status} ({r.steps} steps, {r.wall_s:.1f} s) {r.reason}", flush=True))
+    print(format_table(results))
+    parts = ["ferro-art report stability", args.preset_dir, "--out", args.out]
+    if args.steps:
+        parts += ["--steps", str(args.steps)]
+    elif args.quick:
+        parts.append("--quick")
+    if getattr(args, "arch", "auto") != "auto":
+        parts += ["--arch", args.arch]
+    machine = f"{platform.machine()} {platform.system()}, {arch}, {__import__('os').cpu_count()} CPU cores"
+    write_outputs(results, args.out, " ".join(parts), machine)
+    failed = [r.case for r in results if r.status == "failed"]
+    print(f"wrote {args.out}/stability.csv and stability.md; {len(failed)} failed" + (f": {', '.join(failed)}" if failed else ""))
+    return 1 if failed else 0

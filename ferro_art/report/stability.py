@@ -30,10 +30,25 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 DEFAULT_DIR = "presets/stress"
-DEFAULT_STEPS = 200
+DEFAULT_STEPS = 400
 QUICK_STEPS = 40
 COMPRESSION_BOUND = 0.05  # mean positive density error after the start; DFSPH's own tolerance is 5e-4
 ENERGY_DISCRETISATION = 0.02  # of M |g| Lz: SPH energy is not exactly conserved (kernel, clamp)
+
+# What the stress cases showed, printed under the table of the cases present (measured, see the report).
+FINDINGS = {
+    "viscosity_x1000": "blew up in 15 steps (0.53 m/s in a resting pool) with the old viscosity limit "
+    "0.125 h^2/nu: that criterion is for the smoothing length h/2, not the support h. Fixed in "
+    "engine/timestep.py (0.125 (h/2)^2 / nu); measured 0.05 h^2/nu still diverged, 0.03 held.",
+    "overlapping_blocks": "the initial overlap (rho up to 2 rho0) stores compression energy that the DFSPH "
+    "density solve releases in its first steps (max_iterations reached, 3.4 m/s, rho 9.6 rho0 at step 2), "
+    "then the fluid settles; no NaN, nothing leaves the box, but KE exceeds the potential energy released, "
+    "so the energy check fails. A per-step decompression cap in the density solve was tried and reverted: "
+    "it removed the burst but left the fluid compressed (mean compression 0.4 after 50 steps).",
+    "wcsph_stiffness_x100": "c = 1400 m/s gives dt = 1.1 us (just above min_dt = 1 us): it runs, but one "
+    "simulated second takes ~900,000 steps; with min_dt = 1e-5 it stops with a clean SimulationError (tests).",
+    "max_dt_x100": "the requested 0.2 s is never used: the acceleration/CFL limits set dt (<= 4.7 ms).",
+}
 
 COLUMNS = [
     "case", "n", "steps", "sim_time", "dt_min", "dt_mean", "dt_max", "dt_limits", "max_speed", "speed_bound",
@@ -152,13 +167,12 @@ def run_case(source, steps=DEFAULT_STEPS, arch="cpu", name=None) -> CaseResult:
         full = ((nb < sim.n) & (np.arange(nb.shape[1]) < cnt[:, None])).sum(1) >= 8
         if k >= settle and full.any():
             comp_max = max(comp_max, float(np.maximum(rho[full] - 1.0, 0.0).mean()))
-        if speed > res.speed_bound:
+        # a broken bound is recorded (the first one) but the run goes on, so the table shows how far it went
+        if speed > res.speed_bound and not problem:
             problem = f"step {k}: max speed {speed:.3g} m/s above the bound {res.speed_bound:.3g} m/s"
-            break
-        if ke > bound:
+        if ke > bound and not problem:
             what = "M (a_cap + g) L" if has_magnets else "PE released + surface energy + 2 %"
             problem = f"step {k}: kinetic energy {ke:.3g} J above {what} = {bound:.3g} J"
-            break
     res.wall_s = time.perf_counter() - t0
     res.steps = len(dts)
     res.sim_time = float(sim.time)
@@ -193,7 +207,7 @@ def _fmt(v):
 
 
 def format_table(results, markdown=False):
-    cols = ["case", "n", "steps", "dt_min", "dt_mean", "dt_max", "max_speed", "max_ke", "energy_bound",
+    cols = ["case", "n", "steps", "sim_time", "dt_min", "dt_mean", "dt_max", "max_speed", "speed_bound", "max_ke", "energy_bound",
             "max_density_error", "max_compression", "wall_s", "status", "reason"]
     rows = [[_fmt(getattr(r, c)) for c in cols] for r in results]
     if markdown:
@@ -239,6 +253,9 @@ def write_outputs(results, out_dir, command, machine):
         "",
     ]
     md += [f"- {r.case}: {r.dt_limits or '-'}" for r in results]
+    notes = [f"- **{r.case}**: {FINDINGS[r.case]}" for r in results if r.case in FINDINGS]
+    if notes:
+        md += ["", "Findings (measured while writing this report):", ""] + notes
     (out / "stability.md").write_text("\n".join(md) + "\n")
 
 

@@ -96,3 +96,12 @@ def test_report_writes_table_and_fails_on_a_failing_case(tmp_path, capsys):
     assert stability.run(ns) == 1
     rows = {r["case"]: r for r in csv.DictReader(open(tmp_path / "out" / "stability.csv"))}
     assert rows["wcsph_min_dt"]["status"] == "failed" and "min_dt" in rows["wcsph_min_dt"]["reason"]
+
+
+def test_overlapping_blocks_relax_without_a_burst():
+    """Two interleaved blocks start at up to 2 rho0. Corrected in one step this burst at 3.4 m/s with
+    ~50x the kinetic energy gravity released; the density solve now removes at most 0.2 rho0 per step."""
+    r = run_case(STRESS / "overlapping_blocks.toml", steps=20, arch="cpu")
+    assert r.steps == 20 and math.isfinite(r.max_speed)
+    assert r.max_ke <= r.energy_bound  # no energy from nowhere, from the first step on
+    assert r.max_speed < 1.0  # measured 0.35 m/s with the cap (3.4 m/s without)

@@ -2,7 +2,8 @@
 
 Two Jacobi-style solves share one factor a_i = 1 / (|sum_j V_j grad W_ij|^2 + sum_j |V_j grad W_ij|^2):
 - the divergence solve makes D(rho)/Dt = 0 (stable, few iterations),
-- the density solve makes the predicted density rho + dt D(rho)/Dt = rho0.
+- the density solve makes the predicted density rho + dt D(rho)/Dt = rho0 (a far compressed
+  particle: at most MAX_DECOMPRESSION lower than now, per step).
 Their per-particle stiffness k (pressure / rho0, in m^2/s^2) corrects velocities with
 dv_i = -dt sum_j V_j (k_i + k_j) grad W_ij (boundary j: k_j = 0, so the Jacobi step stays consistent
 with the factor a_i).
@@ -21,6 +22,13 @@ FIXED = 1e9  # fixed-point scale for order-independent sums of residuals
 # warm starting the undamped update amplifies a checkerboard mode near walls (measured: it diverged on
 # a resting pool at step 3); 0.5 is the IISPH choice and converges there.
 RELAX = 0.5
+# Most density error (fraction of rho0) the density solve removes in one step. A state far from rest
+# (presets/stress/overlapping_blocks: two interleaved blocks, rho = 2 rho0) corrected at once needs
+# velocities ~ h / dt: it overshot (9.6 rho0 the next step), hit max_iterations and burst at 3.4 m/s,
+# 50x the kinetic energy gravity could supply. Measured caps: 0.05 and 0.1 left clumps compressed
+# (mean compression 0.4 / 0.04 after 50 steps), 0.3 and 0.5 still burst (0.5-0.8 m/s); 0.2 decompressed
+# in ~10 steps at 0.35 m/s. Ordinary errors (~1e-3) are far below it: normal scenes solve as before.
+MAX_DECOMPRESSION = 0.2
 
 
 @ti.kernel
@@ -71,8 +79,9 @@ def _density_residual(p: ti.template(), dt: ti.f32) -> ti.i64:
     total = ti.i64(0)
     for i in range(p.n_fluid):
         pred = p.rho[i] + dt * density_rate(p, i)
-        p.s[i] = pred - 1.0
-        total += ti.cast(ti.max(pred - 1.0, 0.0) * FIXED, ti.i64)
+        target = ti.max(1.0, p.rho[i] - MAX_DECOMPRESSION)  # rest density unless far compressed
+        p.s[i] = pred - target
+        total += ti.cast(ti.max(pred - target, 0.0) * FIXED, ti.i64)
     return total
 
 

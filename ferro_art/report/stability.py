@@ -40,11 +40,11 @@ FINDINGS = {
     "viscosity_x1000": "blew up in 15 steps (0.53 m/s in a resting pool) with the old viscosity limit "
     "0.125 h^2/nu: that criterion is for the smoothing length h/2, not the support h. Fixed in "
     "engine/timestep.py (0.125 (h/2)^2 / nu); measured 0.05 h^2/nu still diverged, 0.03 held.",
-    "overlapping_blocks": "the initial overlap (rho up to 2 rho0) stores compression energy that the DFSPH "
-    "density solve releases in its first steps (max_iterations reached, 3.4 m/s, rho 9.6 rho0 at step 2), "
-    "then the fluid settles; no NaN, nothing leaves the box, but KE exceeds the potential energy released, "
-    "so the energy check fails. A per-step decompression cap in the density solve was tried and reverted: "
-    "it removed the burst but left the fluid compressed (mean compression 0.4 after 50 steps).",
+    "overlapping_blocks": "the initial overlap (rho up to 2 rho0) was corrected by the DFSPH density solve "
+    "in one step: max_iterations reached, rho 9.6 rho0 at step 2, a burst at 3.4 m/s with 50x the kinetic "
+    "energy gravity released (energy check failed). Fixed in engine/pressure_dfsph.py: the density solve "
+    "removes at most 0.2 rho0 of density error per step (MAX_DECOMPRESSION; 0.05/0.1 left clumps, 0.3/0.5 "
+    "still burst), so the overlap relaxes over ~10 steps.",
     "wcsph_stiffness_x100": "c = 1400 m/s gives dt = 1.1 us (just above min_dt = 1 us): it runs, but one "
     "simulated second takes ~900,000 steps; with min_dt = 1e-5 it stops with a clean SimulationError (tests).",
     "max_dt_x100": "the requested 0.2 s is never used: the acceleration/CFL limits set dt (<= 4.7 ms).",

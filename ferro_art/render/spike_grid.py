@@ -54,7 +54,7 @@ class SpikeGrid:
         self.on = ti.field(ti.i32, shape=self.shape)
         self.state_height = ti.field(ti.f32, shape=self.shape)  # peak-to-trough spike height, m
         self.height = ti.field(ti.f32, shape=self.shape)  # the same, smoothed: what is rendered
-        self.stats = ti.field(ti.i64, shape=9)  # sum h, h ratio, h x, h y, h z, max h, h dx, h dy, h dz
+        self.stats = ti.field(ti.i64, shape=10)  # sum h, h ratio, h x, h y, h z, max h, h dx, h dy, h dz, max smoothed h
         self.dxc_v = ti.Vector(list(self.dxc.astype(np.float32)))
         self.n_v = ti.Vector(list(self.shape))
         # per-frame pattern parameters (smoothed): k, origin
@@ -172,7 +172,7 @@ class SpikeGrid:
     def _update_state(self, dt_over_tau: ti.f32, off_ratio: ti.f32, height_per_ratio: ti.f32, cap: ti.f32):
         # hysteresis + first-order growth/decay (numpy twins: spikes.hysteresis_on, update_amplitude)
         decay = ti.exp(-dt_over_tau)
-        for a in range(9):
+        for a in range(10):
             self.stats[a] = 0
         for I in ti.grouped(self.state_height):
             r = self.ratio[I]
@@ -228,6 +228,8 @@ class SpikeGrid:
                 J = ti.min(ti.max(I + c - 1, 0), self.n_v - 1)
                 acc += w * self.state_height[J]
             self.height[I] = acc / 64.0
+            if self.valid[I] >= 2:  # what the march samples near the surface
+                ti.atomic_max(self.stats[9], ti.cast(acc / 64.0 / self.dxc_v[2] * 4096.0 + 1.0, ti.i64))
 
     def reset(self):
         """Forget the spike state (all off, flat)."""
@@ -258,9 +260,9 @@ class SpikeGrid:
         self._update_state(dt_over_tau, 1.0 - float(self.cfg.hysteresis), hpr, cap)
         self._smooth_height()
         st = self.stats.to_numpy().astype(np.float64) / 4096.0
-        # interior nodes (stronger field nearer the magnet) enter the trilinear height at the
-        # surface too: allow 50 % more than the surface maximum, never more than the cap
-        self.max_height = min(1.5 * st[5] * self.dxc[2], cap)
+        # the largest smoothed height at surface/air nodes; interior nodes (stronger field nearer
+        # the magnet) enter the trilinear height at the surface too: 25 % margin, at most the cap
+        self.max_height = min(1.25 * st[9] * self.dxc[2], cap) if st[5] > 0.0 else 0.0
         if st[0] > 0.0:
             mean_ratio = st[1] / st[0]
             centroid = st[2:5] / st[0] * self.dxc

@@ -121,9 +121,10 @@ class RayMarcher:
         a = 0.0
         if self.prm[P_SPIKES] > 0.5:
             i, f = self.coarse_coords(p)
-            a = self.coarse_lerp(self.sg.height, i, f)
+            hd = self.coarse_lerp(self.sg.height_dir, i, f)
+            a = hd[0]
             if a > 1e-7:
-                d = self.coarse_lerp(self.sg.dir, i, f).normalized(1e-12)
+                d = ti.Vector([hd[1], hd[2], hd[3]]).normalized(1e-12)
                 rel = p - ti.Vector([self.prm[P_ORIGIN], self.prm[P_ORIGIN + 1], self.prm[P_ORIGIN + 2]])
                 # pattern coordinates: p is carried along the local direction d onto the plane
                 # through the origin normal to the mean spike direction n; (u, v) are its

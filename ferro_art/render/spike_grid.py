@@ -54,6 +54,8 @@ class SpikeGrid:
         self.on = ti.field(ti.i32, shape=self.shape)
         self.state_height = ti.field(ti.f32, shape=self.shape)  # peak-to-trough spike height, m
         self.height = ti.field(ti.f32, shape=self.shape)  # the same, smoothed: what is rendered
+        # (height, direction) packed for the march: one 16-byte read per node instead of two arrays
+        self.height_dir = ti.Vector.field(4, ti.f32, shape=self.shape)
         self.stats = ti.field(ti.i64, shape=10)  # sum h, h ratio, h x, h y, h z, max h, h dx, h dy, h dz, max smoothed h
         self.dxc_v = ti.Vector(list(self.dxc.astype(np.float32)))
         self.n_v = ti.Vector(list(self.shape))
@@ -228,6 +230,8 @@ class SpikeGrid:
                 J = ti.min(ti.max(I + c - 1, 0), self.n_v - 1)
                 acc += w * self.state_height[J]
             self.height[I] = acc / 64.0
+            d = self.dir[I]
+            self.height_dir[I] = ti.Vector([acc / 64.0, d[0], d[1], d[2]])
             if self.valid[I] >= 2:  # what the march samples near the surface
                 ti.atomic_max(self.stats[9], ti.cast(acc / 64.0 / self.dxc_v[2] * 4096.0 + 1.0, ti.i64))
 
@@ -236,6 +240,7 @@ class SpikeGrid:
         self.on.fill(0)
         self.state_height.fill(0.0)
         self.height.fill(0.0)
+        self.height_dir.fill(0.0)
         self.origin = None
         self.k = 2.0 * math.pi / self.lambda_c
         self.mean_dir = np.array([0.0, 0.0, 1.0])

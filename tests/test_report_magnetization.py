@@ -41,7 +41,7 @@ def test_files_and_columns(report):
     assert methods == {m for m, _ in rep.METHODS}
     md = (out / "magnetization.md").read_text()
     assert "ferro-art report magnetization presets/test_small.toml" in md  # the regenerating command
-    assert "Recommended: **k = " in md
+    assert "- for accuracy: **k = " in md and "- for the picture: **k = " in md
 
 
 @pytest.mark.parametrize("chi", [1.0, 0.01])  # the test preset's chi (schema default 1) and the paper's
@@ -99,3 +99,19 @@ def test_every_k_error_grows_with_k(report):
     for a, b in zip(ev, fol):
         if int(a["iteration"]) > 0:
             assert float(a["rmse"]) == float(b["rmse"])
+
+
+@pytest.mark.parametrize("chi", [1.0, 0.01, rep.CHI_DIVERGE])
+def test_warm_start_plus_external_change(report, chi):
+    # keeping the particles' own field and adding the external field's change: never costs
+    # iterations against the bare earlier solution (measured 1 fewer at every chi)
+    _, rows = report
+    warm, hw = _final(rows, chi, "krylov_warm")
+    shifted, hs = _final(rows, chi, "krylov_warm_shifted")
+    assert int(shifted["iteration"]) <= int(warm["iteration"])
+    assert float(shifted["rmse"]) < 1e-3
+    if chi <= 1.0:
+        # and starts closer at moderate chi (measured 2x at chi = 1, 170x at 0.01); at chi = 5 the
+        # fluid screens most of the external change (H_in ~ H_ext / (1 + chi) in a layer), so adding
+        # all of it overshoots: measured 1.8x farther there, not asserted
+        assert float(hs[0]["rmse"]) < float(hw[0]["rmse"])

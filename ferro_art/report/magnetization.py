@@ -11,16 +11,19 @@ the RMS error of H against a converged reference (Krylov to a relative residual 
 dense direct solve for N <= 1100), after every iteration, for: the paper's all-particle fixed
 point, the paper's literal neighbours-only fixed point, Krylov (GMRES) from the cold start, and
 Krylov warm-started from the solution with the magnet ``every`` steps earlier on its path (what
-the simulation's magnetics stage does).
+the simulation's magnetics stage does), and that warm start plus the change of H_ext.
 
-Study 2 ("every"): the SPH simulation with magnets, magnetization re-solved every k-th step
-(k = 1, 2, 4, 8, 16); at each step the H the step used is compared against a freshly converged
-H at the same positions; wall time per step.
+Study 2 ("every"): the SPH simulation with magnets (after ``--warm-steps`` steps near the last
+keyframe), magnetization re-solved every k-th step (k = 1, 2, 4, 8, 16) from the same state; at
+each step the H the step used is compared against a freshly converged H at the same positions;
+wall time per step; also the error if a kept H followed the external field (H - H_ext kept).
+
+CSV columns (``CSV_COLUMNS``): study (convergence | every), n, chi, method, every (k), step,
+iteration, seconds (since the solve's start | wall time of the step), residual, rmse (relative).
 
 Imports nothing heavy at import time (the CLI lists the report kinds by importing them).
 """
 import csv
-import math
 import os
 import time
 
@@ -33,13 +36,15 @@ METHODS = (
     ("neighbours_fixed_point", "neighbours only (paper, fixed point)"),
     ("krylov", "Krylov (GMRES), cold"),
     ("krylov_warm", "Krylov (GMRES), warm start"),
+    ("krylov_warm_shifted", "Krylov, warm start + H_ext change"),
 )
 RUN_TOL = 1e-6  # relative residual at which a history stops (RMSE then ~1e-6, the float32 floor)
 REF_TOL = 1e-7  # reference solve
 DENSE_MAX_N = 1100  # reference by a dense direct solve up to here (3N x 3N float64: 75 MB at 1024)
 CHI_DIVERGE = 5.0  # above the fixed point's limit on a flat layer: |2 chi / (3 + chi)| > 1 for chi > 3
 RMSE_TARGET = 1e-3  # "converged enough" for the time-to-accuracy columns
-EVERY_OK = 0.01  # largest acceptable relative RMS error of H for choosing k (force ~ H^2: ~2 %)
+EVERY_OK = 0.01  # largest relative RMS error of H for choosing k, for accuracy (force ~ H^2: ~2 %)
+EVERY_VISUAL = 0.05  # ... for the picture (spike amplitude and criterion move by the same fraction)
 FOLLOW = "kept_minus_ext_plus_ext"  # every-k rows of the H_ext-refreshing variant
 FALLBACK_SPEED = 0.0042  # m/s: the default preset's magnet speed (33.5 mm in 8 s)
 
@@ -51,6 +56,8 @@ def add_arguments(parser):
     parser.add_argument("--chis", default="", help="susceptibilities (default: the preset's, 0.01 and 5)")
     parser.add_argument("--every", default="1,2,4,8,16", help="re-solve intervals k for the every-k study")
     parser.add_argument("--steps", type=int, default=48, help="SPH steps per k in the every-k study")
+    parser.add_argument("--warm-steps", type=int, default=200,
+                        help="SPH steps (preset's k) before the every-k study, for the fluid to respond to the field")
     parser.add_argument("--max-iter", type=int, default=40, help="iterations per method in the convergence study")
     parser.add_argument("--diverge-max-n", type=int, default=16384,
                         help="largest N for the chi = 5 case (it only shows the fixed point's divergence)")
@@ -196,8 +203,10 @@ def convergence_study(scene, sizes, chis, max_iter, diverge_max_n, log):
             ref_s = time.perf_counter() - t
             log(f"  N={n} chi={chi:g}: reference residual {ref_info['residual']:.1e} ({ref_s:.1f} s), matvec {matvec * 1e3:.0f} ms")
             for key, _label in METHODS:
-                method = "krylov" if key == "krylov_warm" else key
-                x0 = prev if key == "krylov_warm" else None
+                method = "krylov" if key.startswith("krylov") else key
+                # warm starts: the earlier solution, or it plus the change of the external field
+                # (the particles' own field kept, the magnet's motion added: a cheap better guess)
+                x0 = dict(krylov_warm=prev, krylov_warm_shifted=prev + b1 - b0).get(key)
                 hist, info = _history(solver, x, b1, chi, vol, s, ref, method, max_iter, x0)
                 for r in hist:
                     rows.append(dict(study="convergence", n=n, chi=chi, method=key, every="", step="", **r))
@@ -214,7 +223,7 @@ def convergence_study(scene, sizes, chis, max_iter, diverge_max_n, log):
     return rows, summary, dict(shift=shift, every=every, dt=dt, t1=t1)
 
 
-def every_study(scene, ks, steps, log):
+def every_study(scene, ks, steps, warm_steps, log):
     """Rows of the every-k study and a summary per k (one simulation, its state restored for each k)."""
     import numpy as np
 
@@ -228,18 +237,18 @@ def every_study(scene, ks, steps, log):
     chi = stage.chi
     fresh = MagnetizationSolver(n)
     t1 = final_time(scene)
-    # start just before the last keyframe: the magnet is near and still moving; a few steps with
-    # k = 1 get the fluid moving under the field first (compile time goes there too)
-    warm_steps = max(2, steps // 8)
+    # end at the last keyframe: the magnet is near and still moving; the warm-up steps (with the
+    # preset's own k) let the lattice relax and the fluid respond to the field first
     sim.time = max(0.0, t1 - (warm_steps + steps) * float(scene.solver.max_dt))
     base_cfg = stage.cfg
-    stage.cfg = with_changes(base_cfg, every=1)
     for _ in range(warm_steps):
         sim.step()
+    stage.cfg = with_changes(base_cfg, every=1)
     snap = dict(x=p.x.to_numpy(), v=p.v.to_numpy(), k=p.k.to_numpy(), kv=p.kv.to_numpy(),
                 time=sim.time, dt=sim.dt, steps=sim.steps)
     rec = {}
     orig = stage.update_field
+    x_last = {}
 
     def patched(states):
         solving = stage.calls % stage.cfg.every == 0
@@ -255,7 +264,10 @@ def every_study(scene, ks, steps, log):
         # H - H_ext of the last solve and add the current external field (evaluated a posteriori
         # on this trajectory, which the stage's kept H drove)
         h_follow = h_used if solving else h_used + h_ext - rec["h_ext_solve"]
-        rec.update(rmse=_rel_rms(h_used, h_fresh), rmse_follow=_rel_rms(h_follow, h_fresh),
+        x_now = p.x.to_numpy()[:n].astype(float)
+        moved = float(np.sqrt(np.mean(np.sum((x_now - x_last["x"]) ** 2, axis=1)))) if "x" in x_last else 0.0
+        x_last["x"] = x_now
+        rec.update(rmse=_rel_rms(h_used, h_fresh), rmse_follow=_rel_rms(h_follow, h_fresh), moved=moved / p.spacing,
                    iterations=int(stage.last_info.get("iterations", 0)) if solving else 0,
                    residual=float(stage.last_info.get("residual", float("nan"))),
                    fresh_converged=bool(info["converged"]), extra=time.perf_counter() - t)
@@ -271,13 +283,15 @@ def every_study(scene, ks, steps, log):
             sim.time, sim.dt, sim.steps = snap["time"], snap["dt"], snap["steps"]
             stage.cfg = with_changes(base_cfg, every=int(k))
             stage.calls = 0
-            errs, errs_f, secs, its = [], [], [], []
+            errs, errs_f, secs, its, mv = [], [], [], [], []
+            x_last.clear()
             for i in range(steps):
                 t = time.perf_counter()
                 sim.step()
                 wall = time.perf_counter() - t - rec["extra"]
                 errs.append(rec["rmse"])
                 errs_f.append(rec["rmse_follow"])
+                mv.append(rec["moved"])
                 secs.append(wall)
                 its.append(rec["iterations"])
                 rows.append(dict(study="every", n=n, chi=chi, method=base_cfg.method, every=k, step=i,
@@ -289,7 +303,7 @@ def every_study(scene, ks, steps, log):
             summary.append(dict(every=k, mean=float(e.mean()), max=float(e.max()), p95=float(np.percentile(e, 95)),
                                 ms=1e3 * float(np.median(secs)), ms_mean=1e3 * float(np.mean(secs)),
                                 iterations=float(np.sum(its)) / steps, mean_follow=float(ef.mean()),
-                                max_follow=float(ef.max())))
+                                max_follow=float(ef.max()), moved=float(np.mean(mv[1:])) if len(mv) > 1 else 0.0))
             log(f"  k={k:3d}: rmse mean {e.mean():.2e} max {e.max():.2e}, {summary[-1]['ms_mean']:.0f} ms/step mean")
     finally:
         stage.update_field = orig
@@ -312,7 +326,8 @@ def plot(path, conv_rows, every_rows, chis, plt):
     import numpy as np
 
     labels = dict(METHODS)
-    colors = dict(fixed_point="tab:red", neighbours_fixed_point="tab:orange", krylov="tab:blue", krylov_warm="tab:green")
+    colors = dict(fixed_point="tab:red", neighbours_fixed_point="tab:orange", krylov="tab:blue", krylov_warm="tab:green",
+                  krylov_warm_shifted="tab:purple")
     sizes = sorted({r["n"] for r in conv_rows})
     styles = ["-", "--", ":", "-."]
     fig, axes = plt.subplots(len(chis) + 1, 2, figsize=(11, 3.2 * (len(chis) + 1)), dpi=72)
@@ -434,13 +449,15 @@ def write_markdown(path, cmd, preset, note, conv_sum, conv_meta, every_sum, ever
         if not ns:
             continue
         n = ns[-1]
-        k, nb, fp, kw = (get(n, chi, m) for m in ("krylov", "neighbours_fixed_point", "fixed_point", "krylov_warm"))
+        k, nb, fp, kw, ks_ = (get(n, chi, m) for m in
+                              ("krylov", "neighbours_fixed_point", "fixed_point", "krylov_warm", "krylov_warm_shifted"))
         s = [f"- **chi = {chi:g}** (N = {n}): Krylov reaches RMSE {k['rmse']:.1e} in {k['iterations']} iterations "
              f"({k['seconds']:.2f} s)."]
         if nb and nb["status"] == "diverged":
             s.append(f"Neighbours only diverges as well (best RMSE {nb['best']:.1e}).")
         elif nb:
-            s.append(f"Neighbours only stalls at RMSE {nb['best']:.1e} ({nb['best'] / max(k['rmse'], 1e-12):.0f}x Krylov's): "
+            ratio = nb["best"] / max(k["rmse"], 1e-12)
+            s.append(f"Neighbours only stalls at RMSE {nb['best']:.1e} ({'> 1000' if ratio > 1e3 else f'{ratio:.0f}'}x Krylov's): "
                      "the truncated sum converges to the wrong field (the paper's 'error 2'), so all particles must be summed.")
         if fp:
             if fp["status"] == "converged":
@@ -450,51 +467,73 @@ def write_markdown(path, cmd, preset, note, conv_sum, conv_meta, every_sum, ever
                 s.append(f"The all-particle fixed point does not converge ({fp['status']}; best RMSE {fp['best']:.1e}): "
                          "its iteration matrix has spectral radius > 1 here.")
         if kw:
-            s.append(f"Warm-started Krylov starts at RMSE {kw['rmse0']:.1e} and needs {kw['iterations']} iterations "
-                     f"instead of {k['iterations']} ({kw['seconds']:.2f} s instead of {k['seconds']:.2f} s).")
+            s.append(f"Warm-started Krylov starts at RMSE {kw['rmse0']:.1e} (cold: {k['rmse0']:.1e}) and needs "
+                     f"{kw['iterations']} iterations instead of {k['iterations']} ({kw['seconds']:.2f} s instead of "
+                     f"{k['seconds']:.2f} s).")
+            if kw["rmse0"] > k["rmse0"]:
+                s.append("Here the earlier solution is farther from the answer than the cold guess H_ext / (1 + chi/3): "
+                         "the magnet's motion changes H_ext more than the particles' own field contributes.")
+        if ks_:
+            s.append(f"Adding the change of H_ext to the warm start (x0 = H_prev + H_ext - H_ext,prev) starts at RMSE "
+                     f"{ks_['rmse0']:.1e} and needs {ks_['iterations']} iterations ({ks_['seconds']:.2f} s)"
+                     + (" (a farther start than the bare warm start, yet no more iterations: at large chi the "
+                        "fluid screens most of the external change, H_in ~ H_ext / (1 + chi) in a layer, so "
+                        "adding all of it overshoots)." if kw and ks_["rmse0"] > kw["rmse0"] else "."))
         L.append(" ".join(s))
     L += ["", "![convergence and every-k](magnetization.png)", ""]
     L += ["## 2. Re-solving only every k-th step", "",
           f"The SPH simulation of the preset (N = {every_meta['n']}, chi = {every_meta['chi']:g}, method "
           f"{every_meta['method']}, tol {every_meta['tol']:g}) from its initial lattice, started at "
           f"t = {every_meta['t_start']:.3f} s (near the last keyframe: the magnet is near and moving), "
-          f"{every_meta['warm_steps']} steps with k = 1 to set the fluid moving, then for each k the same "
+          f"{every_meta['warm_steps']} steps with the preset's k (the lattice relaxes, the fluid responds to the "
+          "field), then for each k the same "
           f"state, {every_meta['steps']} steps with `magnetization.every = k`. At every step the H the step "
           "used (solved this step or kept from the last solve) is compared with a fresh Krylov solve "
           f"(tol {RUN_TOL:g}) at the same positions and magnet. Wall time per step excludes that check.", "",
           "The last two columns: the same kept solution used differently, keeping only the particles' own "
           "field H - H_ext of the last solve and adding the current H_ext every step (the stage refills H_ext "
           "every step anyway); evaluated on the same trajectory.", "",
-          "| k | mean RMSE | 95th pct RMSE | max RMSE | solver iterations / step | wall ms / step (mean) | (median) | mean RMSE, H_ext refreshed | max RMSE, H_ext refreshed |",
-          "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+          "| k | mean RMSE | 95th pct RMSE | max RMSE | solver iterations / step | wall ms / step (mean) | (median) | mean RMSE, H_ext refreshed | max RMSE, H_ext refreshed | RMS motion / step [spacings] |",
+          "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in every_sum:
         L.append(f"| {r['every']} | {r['mean']:.1e} | {r['p95']:.1e} | {r['max']:.1e} | {r['iterations']:.2f} | "
-                 f"{r['ms_mean']:.0f} | {r['ms']:.0f} | {r['mean_follow']:.1e} | {r['max_follow']:.1e} |")
-    ok = [r for r in every_sum if r["max"] <= EVERY_OK]
-    rec = max(ok, key=lambda r: r["every"]) if ok else min(every_sum, key=lambda r: r["every"])
+                 f"{r['ms_mean']:.0f} | {r['ms']:.0f} | {r['mean_follow']:.1e} | {r['max_follow']:.1e} | {r['moved']:.3f} |")
+    def largest(limit, key="max"):
+        ok = [r for r in every_sum if r[key] <= limit]
+        return max(ok, key=lambda r: r["every"]) if ok else min(every_sum, key=lambda r: r["every"])
+
     base = min(every_sum, key=lambda r: r["every"])
+    strict, visual = largest(EVERY_OK), largest(EVERY_VISUAL)
     L += ["", "### Recommendation", ""]
-    L.append(f"Criterion: the largest k whose worst error over the run stays below {EVERY_OK:g} of rms |H| "
-             "(the Kelvin force goes as H^2, so about twice that in force; the spike criterion eq. 16 "
-             "compares M against Mc and moves by the same fraction).")
-    s8 = next((r for r in every_sum if r["every"] == 8), None)
+    L.append(f"Two criteria on the worst error over the run: **{EVERY_OK:g}** of rms |H| for accuracy (the Kelvin "
+             "force goes as H^2, so about twice that in force), and **"
+             f"{EVERY_VISUAL:g}** for the picture (the spike amplitude C0 = beta H, eq. 15, and the spike "
+             "criterion M > Mc, eq. 16, move by the same fraction; a few per cent is not visible).")
     L.append("")
-    L.append(f"Recommended: **k = {rec['every']}** (max error {rec['max']:.1e}, mean {rec['mean']:.1e}, "
-             f"{rec['ms_mean']:.0f} ms per step against {base['ms_mean']:.0f} ms at k = {base['every']}).")
+    for name, r in (("accuracy", strict), ("the picture", visual)):
+        L.append(f"- for {name}: **k = {r['every']}** (max error {r['max']:.1e}, mean {r['mean']:.1e}, "
+                 f"{r['ms_mean']:.0f} ms per step on average against {base['ms_mean']:.0f} ms at k = {base['every']}).")
+    s8 = next((r for r in every_sum if r["every"] == 8), None)
     if s8 is not None:
-        verdict = "justifies" if s8["max"] <= EVERY_OK else "does not justify"
-        L.append(f"The default preset's `every = 8` has max error {s8['max']:.1e} (mean {s8['mean']:.1e}) at "
-                 f"{s8['ms_mean']:.0f} ms per step: this run {verdict} it by the criterion above.")
-    okf = [r for r in every_sum if r["max_follow"] <= EVERY_OK]
-    if okf:
-        rf = max(okf, key=lambda r: r["every"])
+        verdict = ("justifies it for accuracy" if s8["max"] <= EVERY_OK else
+                   "justifies it for the picture only" if s8["max"] <= EVERY_VISUAL else "does not justify it")
         L.append("")
-        L.append(f"If the stage kept H - H_ext and refreshed H_ext every step, the largest k meeting the criterion "
-                 f"would be **k = {rf['every']}** (max error {rf['max_follow']:.1e}, mean {rf['mean_follow']:.1e}).")
-    L += ["", "The error of a kept H grows with the steps since the last solve (the saw-tooth in the plot): "
-          "the magnet moves and the particles move under a field that is not updated. The stage keeps the "
-          "whole H of the last solve (H_ext is refilled every step but a kept H does not follow it), so the "
-          "error includes the change of the external field.", ""]
+        L.append(f"The default preset's `every = 8`: max error {s8['max']:.1e} (mean {s8['mean']:.1e}) at "
+                 f"{s8['ms_mean']:.0f} ms per step: this run {verdict}; the recommended setting is "
+                 f"`every = {visual['every']}` for live/picture use, `every = {strict['every']}` when the field itself is "
+                 "the result.")
+    okf = largest(EVERY_OK, "max_follow"), largest(EVERY_VISUAL, "max_follow")
+    L.append("")
+    L.append(f"Keeping H - H_ext and refreshing H_ext every step would allow k = {okf[0]['every']} (accuracy) and "
+             f"k = {okf[1]['every']} (picture).")
+    if s8 is not None:
+        L += ["", "Why: the error of a kept H grows with the steps since the last solve (the saw-tooth in the plot). "
+              f"Refreshing H_ext removes only part of it (at k = 8: max {s8['max']:.1e} -> {s8['max_follow']:.1e}): most "
+              "comes from the particles' rearrangement, not from the magnet's motion. The particles move "
+              f"{s8['moved']:.3f} spacings per step (RMS) and the pair coupling at one spacing goes as 1/r^3, so "
+              "the near-neighbour part of each particle's field changes by a few per cent in a few steps. "
+              "The stage keeps the whole H of the last solve (H_ext is refilled every step but a kept H does not "
+              "follow it)."]
     with open(path, "w") as f:
         f.write("\n".join(L))
 
@@ -528,6 +567,7 @@ def run(args) -> int:
     max_iter = 15 if quick else int(args.max_iter)
     ks = [1, 2, 4] if quick else _ints(args.every)
     steps = 8 if quick else int(args.steps)
+    warm_steps = 2 if quick else int(args.warm_steps)
     chi_p = float(scene.material.susceptibility)
     if args.chis:
         chis = [float(c) for c in args.chis.split(",")]
@@ -541,7 +581,7 @@ def run(args) -> int:
     log(f"convergence study: sizes {sizes}, chi {chis}")
     conv_rows, conv_sum, conv_meta = convergence_study(scene, sizes, chis, max_iter, int(args.diverge_max_n), log)
     log(f"every-k study: k {ks}, {steps} steps")
-    every_rows, every_sum, every_meta = every_study(scene, ks, steps, log)
+    every_rows, every_sum, every_meta = every_study(scene, ks, steps, warm_steps, log)
     write_csv(os.path.join(args.out, "magnetization.csv"), conv_rows + every_rows)
     plot(os.path.join(args.out, "magnetization.png"), conv_rows, every_rows, chis, plt)
     cmd = "ferro-art report magnetization " + " ".join(

@@ -24,7 +24,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("preset", nargs="?", default=str(ROOT / "presets" / "live.toml"))
     ap.add_argument("--seconds", type=float, default=15.0)
-    ap.add_argument("--render-scale", type=float, default=1.0)
+    ap.add_argument("--render-scale", type=float, default=None, help="default: the preset's render.live_scale")
     ap.add_argument("--fps", type=float, default=None)
     ap.add_argument("--arch", default="auto")
     a = ap.parse_args()

@@ -77,7 +77,7 @@ def cmd_live(args) -> int:
                 parse_hostport(v)
             except ValueError as e:
                 return _fail(f"--{name}: {e}")
-    if not (0.05 <= args.render_scale <= 1.0):
+    if args.render_scale is not None and not (0.05 <= args.render_scale <= 1.0):
         return _fail(f"--render-scale must be in 0.05..1, got {args.render_scale}")
     return run_live(args)
 
@@ -142,7 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
     lv.add_argument("--preview", default=None, metavar="HOST:PORT", help="MJPEG-over-HTTP preview (/, /stream.mjpg, /stats.json), 127.0.0.1 unless a host is given")
     lv.add_argument("--stream", default=None, metavar="URL", help="ffmpeg output: file or URL (udp://, srt://, rtmp://, .ts, .mp4), or - for raw RGB to stdout")
     lv.add_argument("--size", type=_size, default=None, help="output size WxH (default: render size)")
-    lv.add_argument("--render-scale", type=float, default=1.0, help="internal render size as a fraction of the output (upscaled)")
+    lv.add_argument("--render-scale", type=float, default=None, help="internal render size as a fraction of the output, upscaled (default: render.live_scale)")
     lv.add_argument("--fps", type=float, default=None, help="target frame rate (default: render.fps)")
     g = lv.add_mutually_exclusive_group()
     g.add_argument("--frames", type=int, default=None, help="stop after N frames (default: run until SIGINT/SIGTERM)")

@@ -24,6 +24,9 @@ from .pipeline import Pipeline
 
 log = logging.getLogger("ferro_art.live")
 
+# share of the frame period the simulation may use; the rest is for spikes, render and sinks
+SIM_SHARE = 0.4
+
 
 def parse_hostport(text: str, default_host="127.0.0.1"):
     """'HOST:PORT' or 'PORT' -> (host, port); IPv6 as [::1]:PORT."""
@@ -75,11 +78,13 @@ class PresetWatcher:
 
 class LiveLoop:
     def __init__(self, preset_path, arch="auto", fps=None, osc=None, preview=None, stream=None, size=None,
-                 frames=None, seconds=None, stats_file=None, render_scale=1.0):
+                 frames=None, seconds=None, stats_file=None, render_scale=None):
         self.preset_path = Path(preset_path)
         self.scene = load_preset(self.preset_path)
         self.arch = arch
         self.size = size
+        if render_scale is None:
+            render_scale = self.scene.render.live_scale if self.scene.render else 1.0
         self.render_scale = float(render_scale)
         self.fps = float(fps or (self.scene.render.fps if self.scene.render else 30.0))
         self.max_frames = frames if frames is not None else (int(seconds * self.fps) if seconds else None)
@@ -228,9 +233,15 @@ class LiveLoop:
                     log.error("preset reload failed at build: %s", e)
             self._apply_inputs(now - t_start)
             self.pipe.sim.timings, self.pipe.renderer.timings = {}, {}
-            steps, complete = (0, True) if self.controls.paused else self._advance(0.6 * period)
+            steps, complete = (0, True) if self.controls.paused else self._advance(SIM_SHARE * period)
             window["steps"] += steps
             window["slow"] += 0 if complete else 1
+            if self.controls.last_change()[0] != seq_before and self.pipe.sim.magnetics is not None:
+                # input arrived during the steps: refresh the field the spikes see before rendering,
+                # so the picture answers within this frame (input-to-frame latency)
+                seq_before, t_change = self.controls.last_change()
+                self._apply_inputs(time.monotonic() - t_start)
+                self.pipe.sim.magnetics.update_field(self.pipe.sim.magnet_states())
             img = self._upscale(self.pipe.render(period))
             for s in self.sinks:
                 s.write(img)

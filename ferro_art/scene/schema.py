@@ -196,6 +196,7 @@ SCHEMA = Section(
                 "light_direction": _vec((-0.4, -0.6, 1.0), "direction towards the key light", -1e3, 1e3, unit=""),
                 "march_step": Key("float", 0.5, "ray-march step in surface grid cells", lo=0.05, hi=4.0),
                 "exposure": Key("float", 1.0, "image exposure", lo=0.01, hi=100.0),
+                "live_scale": Key("float", 1.0, "live: internal render size as a fraction of width x height, upscaled to it", lo=0.05, hi=1.0),
             },
             "Off-screen renderer.",
             optional=True,

@@ -535,7 +535,7 @@ def write_markdown(path, cmd, preset, note, conv_sum, conv_meta, every_sum, ever
               "The stage keeps the whole H of the last solve (H_ext is refilled every step but a kept H does not "
               "follow it)."]
     with open(path, "w") as f:
-        f.write("\n".join(L))
+        f.write("\n".join(L) + "\n")
 
 
 def run(args) -> int:

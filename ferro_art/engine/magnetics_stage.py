@@ -2,10 +2,26 @@
 
 Built by Simulation only when the scene has magnets (so a scene without them compiles and runs
 none of this). Re-solves the magnetization every `magnetization.every` steps, warm-started
-from the previous solution; in between the last H is kept. Non-convergence is recorded in
-`last_info` (and the step stats), never silent.
+from the previous solution plus the change of the applied field. In between, the particles' own
+contribution H - H_ext of the last solve is kept and the current H_ext added: that follows a moving
+magnet exactly and leaves only the particles' motion as error (docs/magnetization: worst error
+5.6 % instead of 8.0 % at k = 8). Non-convergence is recorded in `last_info` (and the step
+stats), never silent.
 """
 import taichi as ti
+
+
+@ti.kernel
+def _refresh(H: ti.template(), h_ext: ti.template(), h_ext_solved: ti.template(), n: ti.i32):
+    for i in range(n):
+        H[i] += h_ext[i] - h_ext_solved[i]
+        h_ext_solved[i] = h_ext[i]
+
+
+@ti.kernel
+def _copy(src: ti.template(), dst: ti.template(), n: ti.i32):
+    for i in range(n):
+        dst[i] = src[i]
 
 from .kelvin_force import add_kelvin_force
 from .magnetization import MagnetizationSolver
@@ -20,6 +36,7 @@ class MagneticsStage:
         self.chi = float(s.material.susceptibility)
         self.magnets = MagnetSet(max(1, len(s.magnets)))
         self.h_ext = ti.Vector.field(3, ti.f32, sim.n)
+        self.h_ext_solved = ti.Vector.field(3, ti.f32, sim.n)  # H_ext that the current H was solved with
         self.solver = MagnetizationSolver(sim.n)
         self.a_max = float(self.cfg.kelvin_force_max) * 9.81
         self.calls = 0
@@ -42,6 +59,9 @@ class MagneticsStage:
             st = self.sim.stats
             st.magnetization_iterations = int(info.get("iterations", 0))
             st.magnetization_converged = bool(info.get("converged", True))
+            _copy(self.h_ext, self.h_ext_solved, p.n_fluid)
+        else:
+            _refresh(self.solver.H, self.h_ext, self.h_ext_solved, p.n_fluid)
         self.calls += 1
 
     def add_forces(self, states):

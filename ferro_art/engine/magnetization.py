@@ -257,6 +257,7 @@ class MagnetizationSolver:
         self._x_in = None  # vec3 staging fields for the numpy API, made on first use
         self._h_in = None
         self._h_prev = None
+        self._b_prev = None  # H_ext of the last solve (warm start adds its change)
         self._n_prev = -1
         self.last_info: dict = {}
 
@@ -396,6 +397,10 @@ class MagnetizationSolver:
             x0 = b / (1.0 + chi / 3.0)  # the uniform-sphere guess
             if warm_start and self._n_prev == n and self._h_prev is not None and np.all(np.isfinite(self._h_prev)):
                 x0 = self._h_prev
+                if self._b_prev is not None:
+                    # plus the change of the applied field since then (the particles' own part kept):
+                    # never more iterations than the plain warm start (docs/magnetization)
+                    x0 = self._h_prev + (b - self._b_prev)
             if method in ("krylov", "neighbours"):
                 hflat, ginfo = gmres(
                     lambda v: self.apply(v, use_cut), b.ravel(), x0.ravel(), tol, max_iter, restart, callback
@@ -412,6 +417,7 @@ class MagnetizationSolver:
             info.update(converged=False, reason=(info["reason"] + "; non-finite H replaced").strip("; "))
         self._store(n, np.ascontiguousarray(h, dtype=np.float32), float(chi))
         self._h_prev = h.copy()
+        self._b_prev = b.copy()
         self._n_prev = n
         info["seconds"] = time.perf_counter() - t0
         self.last_info = info

@@ -62,7 +62,7 @@ def cmd_render(args) -> int:
         frames = max(1, int(round(seconds * fps)))
     out = args.out or (scene.output.path if scene.output and scene.output.path else f"media/{Path(args.preset).stem}.mp4")
     w, h = args.size if args.size else (None, None)
-    n = render_to_video(scene, out, frames, fps, width=w, height=h, arch=args.arch, export=args.export)
+    n = render_to_video(scene, out, frames, fps, width=w, height=h, arch=args.arch, export=args.export, still=args.still)
     print(f"wrote {n} frames to {out}", file=sys.stderr)
     return 0
 
@@ -133,6 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--size", type=_size, default=None, help="frame size WxH (default: render.width x render.height)")
     r.add_argument("--fps", type=float, default=None, help="frames per second (default: render.fps)")
     r.add_argument("--export", choices=("ply",), default=None, help="also write particles per frame (PLY)")
+    r.add_argument("--still", default=None, metavar="PNG", help="also save the last frame as a PNG")
     r.add_argument("--arch", choices=ARCH_CHOICES, default="auto")
     r.set_defaults(func=cmd_render)
 

@@ -35,7 +35,7 @@ def write_npz(path: Path, sim) -> None:
 
 
 def render_to_video(scene, out: str, frames: int, fps: float, width=None, height=None, arch="auto",
-                    export=None, progress=True, on_frame=None) -> int:
+                    export=None, progress=True, on_frame=None, still=None) -> int:
     """Render ``frames`` frames (frame k at t = k / fps) to an MP4/TS/MKV file or a PNG folder.
 
     Deterministic: same preset + seed + arch -> the same frames. Frame k uses the audio envelope
@@ -75,6 +75,7 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
         exp_dir.mkdir(parents=True, exist_ok=True)
     bar = Progress(frames, label="render") if progress else None
     written = 0
+    img = None
     try:
         for k in range(frames):
             if audio is not None:
@@ -99,6 +100,11 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
             sink.close()
         if bar:
             bar.close()
+        if still is not None and img is not None:
+            import imageio.v3 as iio
+
+            Path(still).parent.mkdir(parents=True, exist_ok=True)
+            iio.imwrite(still, img)  # the last frame rendered
         if written < frames:
             print(f"render: {written} frames written to {out}", file=sys.stderr, flush=True)
     return written

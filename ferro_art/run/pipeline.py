@@ -32,6 +32,9 @@ class Pipeline:
                 spikes_cfg=spikes,
                 material=scene.material,
                 particle_spacing=scene.particles.spacing,
+                # method "external": the H handed over is the applied field, not the field in the fluid
+                applied_field=scene.magnetization.method == "external",
+                aa=bool(self.render_cfg.aa),
                 gravity=float(np.linalg.norm(scene.solver.gravity)) or 9.81,
             )
 

@@ -175,7 +175,7 @@ SCHEMA = Section(
         "spikes": Section(
             {
                 "enabled": Key("bool", True, "map Rosensweig spikes on the surface (needs magnets)"),
-                "beta": Key("float", 1.0, "amplitude per field C0 = beta H (eq. 15), as a fraction of the onset wavelength per Hc", lo=0.0, hi=100.0),
+                "beta": Key("float", 0.3, "spike height (tip to trough) at onset, in onset wavelengths; grows with M/Mc (eq. 15 C0 = beta H), at most one wavelength", lo=0.0, hi=100.0),
                 "pattern": Key("str", "auto", "hexagonal, square, or auto (squares at high field)", choices=("auto", "hexagonal", "square")),
                 "square_above": Key("float", 3.0, "auto: switch to squares above this many times Mc", lo=1.0, hi=1e3),
                 "wavelength_exponent": Key("float", 0.25, "spacing law lambda = lambda_c (Mc/M)^p above onset", lo=0.0, hi=2.0),
@@ -196,6 +196,7 @@ SCHEMA = Section(
                 "light_direction": _vec((-0.4, -0.6, 1.0), "direction towards the key light", -1e3, 1e3, unit=""),
                 "march_step": Key("float", 0.5, "ray-march step in surface grid cells", lo=0.05, hi=4.0),
                 "exposure": Key("float", 1.0, "image exposure", lo=0.01, hi=100.0),
+                "aa": Key("bool", True, "anti-alias silhouettes and spike outlines (adaptive supersampling; off is cheaper live on a CPU)"),
                 "live_scale": Key("float", 1.0, "live: internal render size as a fraction of width x height, upscaled to it", lo=0.05, hi=1.0),
             },
             "Off-screen renderer.",

@@ -132,7 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seconds", type=float, default=None, help="length in simulated seconds (default: output.seconds)")
     r.add_argument("--size", type=_size, default=None, help="frame size WxH (default: render.width x render.height)")
     r.add_argument("--fps", type=float, default=None, help="frames per second (default: render.fps)")
-    r.add_argument("--export", choices=("ply",), default=None, help="also write particles per frame (PLY)")
+    r.add_argument("--export", choices=("ply", "obj", "ply,obj"), default=None,
+                   help="also write per frame: particles (PLY), the surface mesh (OBJ, without the procedural spikes), or both")
     r.add_argument("--still", default=None, metavar="PNG", help="also save the last frame as a PNG")
     r.add_argument("--arch", choices=ARCH_CHOICES, default="auto")
     r.set_defaults(func=cmd_render)

@@ -39,8 +39,16 @@ def test_render_mp4_has_the_frames_and_size(tmp_path):
     f = tmp_path / "s.toml"
     f.write_text(to_toml(small_scene()))
     out = tmp_path / "o.mp4"
-    r = cli("render", str(f), "--frames", "10", "--out", str(out), "--size", "128x72", "--arch", "cpu")
+    r = cli("render", str(f), "--frames", "10", "--out", str(out), "--size", "128x72", "--arch", "cpu", "--export", "ply,obj")
     assert r.returncode == 0, r.stderr[-2000:]
+    exp = tmp_path / "o_export"
+    assert len(list(exp.glob("frame_*.ply"))) == 10 and len(list(exp.glob("surface_*.obj"))) == 10
+    obj = (exp / "surface_00009.obj").read_text().splitlines()
+    verts = np.array([list(map(float, l.split()[1:])) for l in obj if l.startswith("v ")])
+    # the pool's surface mesh spans the container floor-wise and sits near the fluid height (6 mm)
+    assert verts[:, 0].min() < 0.003 and verts[:, 0].max() > 0.027
+    top = verts[(np.abs(verts[:, 0] - 0.015) < 0.005) & (np.abs(verts[:, 1] - 0.015) < 0.005), 2].max()
+    assert 0.003 < top < 0.01, top
     n, _ = imageio_ffmpeg.count_frames_and_secs(str(out))
     assert n == 10
     info = probe(str(out))

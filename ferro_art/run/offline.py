@@ -71,7 +71,8 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
                           duration=(frames / fps if audio else None))
     exp_dir = None
     if export:
-        exp_dir = (outp.parent / (outp.stem + "_particles")) if not png else folder / "particles"
+        export = set(export.split(","))
+        exp_dir = (outp.parent / (outp.stem + "_export")) if not png else folder / "export"
         exp_dir.mkdir(parents=True, exist_ok=True)
     bar = Progress(frames, label="render") if progress else None
     written = 0
@@ -88,8 +89,13 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
                 iio.imwrite(folder / f"frame_{k:05d}.png", img)
             else:
                 sink.write(img)
-            if exp_dir is not None:
+            if exp_dir is not None and "ply" in export:
                 write_ply(exp_dir / f"frame_{k:05d}.ply", pipe.sim.positions(), pipe.sim.velocities())
+            if exp_dir is not None and "obj" in export:
+                from ..io.export import surface_nets, write_obj
+
+                surf = pipe.renderer.surface
+                write_obj(exp_dir / f"surface_{k:05d}.obj", *surface_nets(surf.phi.to_numpy(), surf.dx))
             written += 1
             if on_frame is not None:
                 on_frame(k, img, pipe)

@@ -287,6 +287,12 @@ class LiveLoop:
             "osc": {k: osc[k] for k in ("received", "accepted", "rejected") if k in osc}
             | ({"rejected_by_reason": osc["rejected_by_reason"]} if "rejected_by_reason" in osc else {}),
             "magnets": mags,
+            "magnetization": None if self.pipe.sim.magnetics is None else {
+                "iterations": self.pipe.sim.stats.magnetization_iterations,
+                "converged": self.pipe.sim.stats.magnetization_converged,
+                "unconverged_solves": self.pipe.sim.magnetics.unconverged,
+                "reason": self.pipe.sim.magnetics.last_info.get("reason", ""),
+            },
             "preset": str(self.preset_path),
             "sinks": [s.stats() for s in self.sinks],
         }

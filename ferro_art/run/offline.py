@@ -100,7 +100,9 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
             if on_frame is not None:
                 on_frame(k, img, pipe)
             if bar:
-                bar.update(written, f"t={pipe.sim.time:.2f}s")
+                mag = pipe.sim.magnetics
+                warn = f" magnetization NOT converged in {mag.unconverged} solves ({mag.last_info.get('reason', '')})" if mag and mag.unconverged else ""
+                bar.update(written, f"t={pipe.sim.time:.2f}s{warn}")
     finally:
         if sink is not None:
             sink.close()

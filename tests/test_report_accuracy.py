@@ -1,7 +1,7 @@
 """`ferro-art report accuracy --quick`: the report runs, writes its files, and its numbers show
 what refining each knob must do (errors shrink as dt, tolerance, grid and march step refine).
 
-The quick report is small (384 SPH particles for 0.04 s, 160 x 90 frames), so the checks are
+The quick report is small (600 SPH particles for 0.04 s, 160 x 90 frames), so the checks are
 orderings with margins well inside what it measured (ratios 1.3-2.5), not absolute values.
 """
 import argparse
@@ -32,7 +32,7 @@ def _knob(rows, knob):
         if r["knob"] == knob:
             d = dict(r, label=r["value"])
             for k in ("value", "error", "cost", "density_error", "level_um", "iterations_per_step", "image_rmse",
-                      "height_rms_um", "dt_mean", "steps"):
+                      "height_rms_um", "dt_mean", "steps", "density_error_diff", "position_median_dx"):
                 try:
                     d[k] = float(r[k])
                 except (KeyError, ValueError):
@@ -67,8 +67,8 @@ def test_time_step_error_shrinks_with_dt(report):
     ref = [r for r in _knob(rows, "max_dt") if r["is_reference"]][0]
     coarse, fine = runs[0], runs[-1]
     # density error (the DFSPH constraint violated by the explicit step) and the pool level
-    # against the small-dt reference: both smaller at the finer step (measured 0.0134 vs 0.0099, 43 vs 9 um)
-    assert coarse["density_error"] > 1.1 * fine["density_error"]
+    # against the small-dt reference: both smaller at the finer step (measured 0.0123 vs 0.0044, 32 vs 19 um)
+    assert coarse["density_error"] > 1.5 * fine["density_error"]
     assert coarse["level_um"] > 1.3 * fine["level_um"]
     assert fine["density_error"] > 0.0 and ref["level_um"] == 0.0
     # the fixed step is honoured (or cut by a stability limit, never exceeded): steps * dt = sim time
@@ -85,9 +85,12 @@ def test_tolerance_error_shrinks_and_costs_iterations(report):
     assert runs[-1]["is_reference"]
     loose, preset = runs[0], runs[1]
     assert preset["is_default"]
-    # measured 0.0121 (tol 0.02) vs 0.0081 (tol 5e-4); pool level off the reference by 75 vs 4.9 um
-    assert loose["density_error"] > 1.2 * preset["density_error"]
-    assert loose["level_um"] > 2.0 * preset["level_um"]
+    # against the tight-tolerance reference: density error off by 9.5e-4 (tol 0.02) vs 1.3e-4 (tol 5e-4),
+    # pool level by 6.0 vs 2.6 um, median particle position by 0.094 vs 0.044 spacings
+    assert loose["density_error_diff"] > 3.0 * preset["density_error_diff"]
+    assert loose["level_um"] > 1.5 * preset["level_um"]
+    assert loose["position_median_dx"] > 1.5 * preset["position_median_dx"]
+    assert loose["density_error"] > preset["density_error"]
     # a tighter tolerance needs more pressure iterations per step (measured 2.0, 6.3, 37.6)
     its = [r["iterations_per_step"] for r in runs]
     assert its[0] < its[1] < its[2]

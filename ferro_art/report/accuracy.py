@@ -61,8 +61,8 @@ COLUMNS = [
 ]
 
 ERROR_NAMES = {
-    "max_dt": "density error mean |rho/rho0 - 1| of interior particles",
-    "max_density_error": "density error mean |rho/rho0 - 1| of interior particles",
+    "max_dt": "|density error - the reference run's| (density error: mean |rho/rho0 - 1| of interior particles)",
+    "max_density_error": "|density error - the reference run's| (density error: mean |rho/rho0 - 1| of interior particles)",
     "magnetization.every": "mean relative RMS error of H (against a fresh solve)",
     "magnetization.method": "relative RMS error of H after the solve",
     "grid": "image RMSE (0..255)",
@@ -248,7 +248,7 @@ def sph_study(base, knob, values, ref_value, default, cfg, snap, arch, log):
 
 def _sph_row(knob, value, default, is_ref, r, c):
     return dict(knob=knob, value=value, is_default=int(math.isclose(value, default, rel_tol=1e-9)),
-                is_reference=int(is_ref), error=r["density_error"], error_name=ERROR_NAMES[knob],
+                is_reference=int(is_ref), error=c["density_error_diff"], error_name=ERROR_NAMES[knob],
                 cost=r["cost"], cost_unit="wall s per simulated s", density_error=r["density_error"],
                 density_error_diff=c["density_error_diff"], position_median_dx=c["position_median_dx"],
                 surface_rms_um=c["surface_rms_um"], level_um=c["level_um"], dt_mean=r["dt_mean"], steps=r["steps"],
@@ -483,13 +483,17 @@ def magnetization_summary(rows, scene):
 GOOD_ENOUGH = {"grid": 1.0, "grid_no_spikes": 1.0, "march_step": 1.0}
 
 
+KNEE_FACTOR = 1.5  # "the error stops dropping much": within this factor of the best swept error
+
+
 def knee(rows, good_enough=None):
-    """The knee of an error-cost curve ordered from coarse to fine: the coarsest value after which
-    no further refinement pays in proportion, i.e. every later elasticity -dlog(error)/dlog(cost)
-    is below 1 (the error falls by a smaller factor than the cost rises). Each refinement's cost
-    ratio is floored at 5 % (timing noise on a shared CPU must not make a step look free).
-    With ``good_enough``: the coarser of that and the coarsest value with error <= good_enough.
-    Returns (knee row, list of elasticities)."""
+    """The knee of an error-cost curve ordered from coarse to fine: the coarsest value whose error
+    is within KNEE_FACTOR of the smallest error of the swept (non-reference) values: refining
+    further buys at most that factor while the cost keeps rising. With ``good_enough``: the coarser
+    of that and the coarsest value with error <= good_enough (below what matters).
+    Also returns the elasticities -dlog(error)/dlog(cost) of successive refinements (cost ratios
+    floored at 5 % against timing noise), for the tables: > 1 means a refinement cut the error by a
+    larger factor than it raised the cost."""
     pts = [r for r in rows if not r["is_reference"]]
     el = []
     for a, b in zip(pts, pts[1:]):
@@ -498,9 +502,9 @@ def knee(rows, good_enough=None):
         el.append(de / dc)
     if not pts:
         return None, el
-    paying = [i for i, e in enumerate(el) if e >= 1.0]
-    k = pts[paying[-1] + 1] if paying else pts[0]
-    if good_enough is not None:  # or the coarsest value whose error is already below what matters
+    best = min(r["error"] for r in pts)
+    k = next(r for r in pts if r["error"] <= KNEE_FACTOR * best)
+    if good_enough is not None:
         ok = [i for i, r in enumerate(pts) if r["error"] <= good_enough]
         if ok and ok[0] < pts.index(k):
             k = pts[ok[0]]
@@ -641,6 +645,9 @@ def _mark(r):
         (" (preset)" if r["is_default"] else "") + ("**" if r["is_default"] else "") + (" ref" if r["is_reference"] else "")
 
 
+KEEP_WITHIN = 1.25  # a knee that saves less than this factor of cost over the default: within timing noise, keep
+
+
 def _verdict(rows, name, fmt, unit_hint=""):
     k, el = knee(rows, GOOD_ENOUGH.get(rows[0]["knob"]) if rows else None)
     default = [r for r in rows if r["is_default"] and not r["is_reference"]]
@@ -648,19 +655,27 @@ def _verdict(rows, name, fmt, unit_hint=""):
     if k is None:
         return [f"- `{name}`: no points."]
     kv = fmt(k["value"])
-    line = f"- `{name}`: elasticities of successive refinements (coarse -> fine) {els}; knee at **{kv}**"
-    line += f" (error {k['error']:.3g}, cost {k['cost']:.3g} {k['cost_unit']})."
+    pts = [r for r in rows if not r["is_reference"]]
+    line = f"- `{name}`: elasticities of successive refinements (coarse -> fine) {els}; "
+    if k is pts[-1] and len(pts) > 2:
+        line += (f"**no knee in the swept range**: the error still falls by more than 1.5x down to {kv}.")
+        if default:
+            dv = default[0]
+            line += (f" The preset default {fmt(dv['value'])} has error {dv['error']:.3g} at {dv['cost']:.3g} "
+                     f"{dv['cost_unit']}: choose by the error that is acceptable (see the table).")
+        return [line]
+    line += f"knee at **{kv}** (error {k['error']:.3g}, cost {k['cost']:.3g} {k['cost_unit']})."
     if default:
         dv = default[0]
         if dv is k:
             line += f" The preset default {fmt(dv['value'])} **sits at the knee**."
         else:
-            pts = [r for r in rows if not r["is_reference"]]
             coarser = pts.index(dv) < pts.index(k)
             line += (f" The preset default {fmt(dv['value'])} (error {dv['error']:.3g}, cost {dv['cost']:.3g}) is "
                      f"{'coarser than' if coarser else 'finer than'} the knee")
-            if not coarser and dv["cost"] <= 1.1 * k["cost"]:
-                line += " at no measurable extra cost (within 10 %): keep it."
+            if not coarser and dv["cost"] <= KEEP_WITHIN * k["cost"]:
+                line += (f", but the knee saves less than {100 * (KEEP_WITHIN - 1):.0f} % of the cost (within the timing "
+                         "noise): keep it.")
             else:
                 line += f": recommend {kv}{unit_hint}."
     return [line]
@@ -686,7 +701,7 @@ def write_markdown(path, cmd, preset, meta, dt_rows, tol_rows, ev_rows, m_rows, 
           "`solver.max_dt = dt` and `step(max_dt=dt)` (the CFL/acceleration/capillary limits may still cut it: "
           "`dt_mean` is the step taken). Primary error: the density error mean |rho/rho0 - 1| of interior "
           "particles (>= 85 % of a full support's neighbour count, walls included: the free surface's deficit is no "
-          "solver error), against the reference run's value. Also against the reference (same start, particle i "
+          "solver error) at the end, minus the reference run's (|diff| to ref). Also against the reference (same start, particle i "
           "with particle i): level diff = |centre-of-mass height - reference's| (a compressed pool sits lower), column "
           "top RMS (top particle per column 2 spacings wide: spray counts), and the median particle position "
           "difference. Runs are bit-reproducible (a rerun gives 0), but particle-level differences grow quickly in "
@@ -699,9 +714,11 @@ def write_markdown(path, cmd, preset, meta, dt_rows, tol_rows, ev_rows, m_rows, 
           f"top (F = 0, spikes included) on a {meta['columns']} x {meta['columns']} xy grid, z sampled every "
           f"{meta['dz'] * 1e6:.0f} um.",
           f"- **Magnetization (3)**: {mag_source}", ""]
-    L += ["Knee rule (applied to the primary error, ordered coarse -> fine): the knee is the coarsest value after "
-          "which every further refinement has elasticity -dlog(error)/dlog(cost) below 1, i.e. the error falls by a "
-          "smaller factor than the cost rises (cost ratios floored at 5 % against timing noise). For the render "
+    L += ["Knee rule (applied to the primary error, ordered coarse -> fine): the knee is the coarsest value whose error "
+          "is within a factor 1.5 of the smallest error of the swept values (further refinement buys at most that "
+          "while the cost keeps rising); where that is the finest value swept there is no knee in the range. The "
+          "elasticities -dlog(error)/dlog(cost) of successive refinements are listed too (> 1: the refinement cut the "
+          "error by a larger factor than it raised the cost; cost ratios floored at 5 % against timing noise). For the render "
           "knobs an image RMSE <= 1 (of 255) counts as invisible (8-bit quantisation alone is ~0.3): the knee is then "
           "the coarser of the rule's and the coarsest value below that.", ""]
 
@@ -742,7 +759,8 @@ def write_markdown(path, cmd, preset, meta, dt_rows, tol_rows, ev_rows, m_rows, 
     L += ["", "The same frames without the field (spikes decayed, the smooth surface from the particles alone):", ""]
     L += _table(grid0_rows, [_mark, "image_rmse", "changed_pixels", "height_rms_um", "cost"],
                 ["grid", "image RMSE", "changed px (fraction)", "surface height RMS [um]", "ms / frame"])
-    L += ["", "![grid](accuracy_grid.png)", ""]
+    L += ["", "![grid](accuracy_grid.png)", "", "The reference frame (grid 256, spikes on):", "",
+          "![reference frame](frame_reference.png)", ""]
     L += _verdict(grid_rows, "render.grid", lambda v: f"{int(v)}")
     L += _verdict(grid0_rows, "render.grid (no spikes)", lambda v: f"{int(v)}")
     L += notes.get("grid", [])
@@ -786,8 +804,9 @@ def computed_notes(dt_rows, tol_rows, grid_rows, grid0_rows, march_rows):
     p = _slope([r["dt_mean"] for r in runs], [r["density_error"] for r in runs])
     c = _slope([r["dt_mean"] for r in runs], [r["cost"] for r in runs])
     notes["dt"] = [f"- Density error ~ dt^{p:.2f} and cost ~ dt^{c:.2f} over the swept range (fit over the runs): "
-                   "halving dt halves the density error and doubles the cost, so there is no knee in the swept range; "
-                   "the DFSPH tolerance does not bound this error (its measure is the solver's own, per step)."]
+                   f"halving dt cuts the density error {2 ** p:.2g}x and raises the cost {2 ** -c:.2g}x. The DFSPH "
+                   "tolerance does not bound this error: the solver meets it on its predicted density, the error "
+                   "measured at the new positions grows with dt (the prediction is first order in dt)."]
     runs = [r for r in tol_rows if not r["is_reference"]]
     ref = [r for r in tol_rows if r["is_reference"]]
     if ref:
@@ -823,11 +842,15 @@ def _recommendations(dt_rows, tol_rows, ev_rows, grid_rows, grid0_rows, march_ro
         d = [r for r in rows if r["is_default"] and not r["is_reference"]]
         if k is None or not d:
             continue
+        pts = [r for r in rows if not r["is_reference"]]
         if d[0] is k:
             out.append(f"- `{name}` = {fmt(k['value'])}: keep (at the knee).")
-        elif rows.index(d[0]) > rows.index(k) and d[0]["cost"] <= 1.1 * k["cost"]:
-            out.append(f"- `{name}` = {fmt(d[0]['value'])}: keep (finer than the knee {fmt(k['value'])} at no "
-                       "measurable extra cost).")
+        elif k is pts[-1] and len(pts) > 2:
+            out.append(f"- `{name}` = {fmt(d[0]['value'])}: no knee in the swept range (error {d[0]['error']:.3g} at "
+                       f"the default); keep unless that error is too large.")
+        elif pts.index(d[0]) > pts.index(k) and d[0]["cost"] <= KEEP_WITHIN * k["cost"]:
+            out.append(f"- `{name}` = {fmt(d[0]['value'])}: keep (finer than the knee {fmt(k['value'])}, which would "
+                       f"save under {100 * (KEEP_WITHIN - 1):.0f} % of the cost: timing noise).")
         else:
             out.append(f"- `{name}`: default {fmt(d[0]['value'])}, knee {fmt(k['value'])} "
                        f"(error {d[0]['error']:.3g} -> {k['error']:.3g}, cost {d[0]['cost']:.3g} -> {k['cost']:.3g} "

@@ -12,6 +12,9 @@ import pytest
 
 from ferro_art.report import accuracy
 
+# the default preset as the report was calibrated on (tests/data explains why a frozen copy)
+SCENE = "tests/data/accuracy_scene.toml"
+
 
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
@@ -19,7 +22,7 @@ def report(tmp_path_factory):
     parser = argparse.ArgumentParser()
     parser.add_argument("--arch", default="cpu")
     accuracy.add_arguments(parser)
-    args = parser.parse_args(["presets/default.toml", "--out", str(out), "--quick", "--arch", "cpu"])
+    args = parser.parse_args([SCENE, "--out", str(out), "--quick", "--arch", "cpu"])
     assert accuracy.run(args) == 0
     with open(out / "accuracy.csv", newline="") as f:
         rows = list(csv.DictReader(f))
@@ -53,7 +56,7 @@ def test_files_and_columns(report):
         p = out / name
         assert p.is_file() and 1_000 < p.stat().st_size < 300_000, name
     md = (out / "accuracy.md").read_text()
-    assert "ferro-art report accuracy presets/default.toml" in md.split("## Scenes")[0]
+    assert f"ferro-art report accuracy {SCENE}" in md.split("## Scenes")[0]
     for knob in ("max_dt", "max_density_error", "magnetization.every", "grid", "march_step"):
         assert any(r["knob"] == knob for r in rows), knob
     # every knob marks the preset's value (the plots' red star) where it is swept

@@ -260,10 +260,11 @@ def every_study(scene, ks, steps, warm_steps, log):
         h_ext = stage.h_ext.to_numpy()[:n].astype(float)
         if solving:
             rec["h_ext_solve"] = h_ext
-        # a cheap variant the stage could use between solves: keep the particles' own field
-        # H - H_ext of the last solve and add the current external field (evaluated a posteriori
-        # on this trajectory, which the stage's kept H drove)
-        h_follow = h_used if solving else h_used + h_ext - rec["h_ext_solve"]
+        # the stage keeps the particles' own field H - H_ext of the last solve and adds the current
+        # external field (FOLLOW rows); for comparison, keeping the whole H of the last solve (the
+        # plain rows: what the stage did before), evaluated a posteriori on the same trajectory
+        h_follow = h_used
+        h_used = h_used if solving else h_used - h_ext + rec["h_ext_solve"]
         x_now = p.x.to_numpy()[:n].astype(float)
         moved = float(np.sqrt(np.mean(np.sum((x_now - x_last["x"]) ** 2, axis=1)))) if "x" in x_last else 0.0
         x_last["x"] = x_now
@@ -364,7 +365,7 @@ def plot(path, conv_rows, every_rows, chis, plt):
         if k == 8 or (k == ks[-1] and 8 not in ks):
             ax.semilogy([r["step"] for r in hf], [max(r["rmse"], 1e-8) for r in hf], ":",
                         color=cmap(i / max(1, len(ks) - 1)), lw=1.0,
-                        label=f"k = {k}, H_ext refreshed")
+                        label=f"k = {k}, whole H kept")
     ax.axhline(EVERY_OK, color="gray", ls="--", lw=1)
     ax.set_xlabel("SPH step")
     ax.set_ylabel("RMSE of used H vs fresh H")
@@ -380,8 +381,8 @@ def plot(path, conv_rows, every_rows, chis, plt):
     ax.set_xlabel("k")
     ax.set_ylabel("wall time per step [ms]", color="tab:blue")
     ax2 = ax.twinx()
-    ax2.semilogy(ks, mean_e, "s--", color="tab:red", label="kept H (the stage)")
-    ax2.semilogy(ks, mean_f, "^:", color="tab:red", label="kept H - H_ext, H_ext refreshed")
+    ax2.semilogy(ks, mean_e, "s--", color="tab:red", label="whole H kept (no refresh)")
+    ax2.semilogy(ks, mean_f, "^:", color="tab:red", label="the stage: H - H_ext kept, H_ext refreshed")
     ax2.legend(fontsize=7, loc="lower right")
     ax2.set_ylabel("mean RMSE of H", color="tab:red")
     ax.set_title("cost and error against k")
@@ -490,10 +491,10 @@ def write_markdown(path, cmd, preset, note, conv_sum, conv_meta, every_sum, ever
           f"state, {every_meta['steps']} steps with `magnetization.every = k`. At every step the H the step "
           "used (solved this step or kept from the last solve) is compared with a fresh Krylov solve "
           f"(tol {RUN_TOL:g}) at the same positions and magnet. Wall time per step excludes that check.", "",
-          "The last two columns: the same kept solution used differently, keeping only the particles' own "
-          "field H - H_ext of the last solve and adding the current H_ext every step (the stage refills H_ext "
-          "every step anyway); evaluated on the same trajectory.", "",
-          "| k | mean RMSE | 95th pct RMSE | max RMSE | solver iterations / step | wall ms / step (mean) | (median) | mean RMSE, H_ext refreshed | max RMSE, H_ext refreshed | RMS motion / step [spacings] |",
+          "Two ways of using the kept solution between solves, on the same trajectory: the stage's (keep "
+          "the particles' own field H - H_ext of the last solve and add the current H_ext: the columns "
+          "'stage'), and keeping the whole H of the last solve (the first RMSE columns).", "",
+          "| k | mean RMSE, whole H kept | 95th pct | max | solver iterations / step | wall ms / step (mean) | (median) | mean RMSE, stage | max RMSE, stage | RMS motion / step [spacings] |",
           "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in every_sum:
         L.append(f"| {r['every']} | {r['mean']:.1e} | {r['p95']:.1e} | {r['max']:.1e} | {r['iterations']:.2f} | "
@@ -503,7 +504,7 @@ def write_markdown(path, cmd, preset, note, conv_sum, conv_meta, every_sum, ever
         return max(ok, key=lambda r: r["every"]) if ok else min(every_sum, key=lambda r: r["every"])
 
     base = min(every_sum, key=lambda r: r["every"])
-    strict, visual = largest(EVERY_OK), largest(EVERY_VISUAL)
+    strict, visual = largest(EVERY_OK, "max_follow"), largest(EVERY_VISUAL, "max_follow")
     L += ["", "### Recommendation", ""]
     L.append(f"Two criteria on the worst error over the run: **{EVERY_OK:g}** of rms |H| for accuracy (the Kelvin "
              "force goes as H^2, so about twice that in force), and **"
@@ -511,29 +512,27 @@ def write_markdown(path, cmd, preset, note, conv_sum, conv_meta, every_sum, ever
              "criterion M > Mc, eq. 16, move by the same fraction; a few per cent is not visible).")
     L.append("")
     for name, r in (("accuracy", strict), ("the picture", visual)):
-        L.append(f"- for {name}: **k = {r['every']}** (max error {r['max']:.1e}, mean {r['mean']:.1e}, "
+        L.append(f"- for {name}: **k = {r['every']}** (max error {r['max_follow']:.1e}, mean {r['mean_follow']:.1e}, "
                  f"{r['ms_mean']:.0f} ms per step on average against {base['ms_mean']:.0f} ms at k = {base['every']}).")
     s8 = next((r for r in every_sum if r["every"] == 8), None)
     if s8 is not None:
-        verdict = ("justifies it for accuracy" if s8["max"] <= EVERY_OK else
-                   "justifies it for the picture only" if s8["max"] <= EVERY_VISUAL else "does not justify it")
+        verdict = ("justifies it for accuracy" if s8["max_follow"] <= EVERY_OK else
+                   "justifies it for the picture only" if s8["max_follow"] <= EVERY_VISUAL else "does not justify it")
         L.append("")
-        L.append(f"The default preset's `every = 8`: max error {s8['max']:.1e} (mean {s8['mean']:.1e}) at "
+        L.append(f"`every = 8` (the first default): max error {s8['max_follow']:.1e} (mean {s8['mean_follow']:.1e}) at "
                  f"{s8['ms_mean']:.0f} ms per step: this run {verdict}; the recommended setting is "
                  f"`every = {visual['every']}` for live/picture use, `every = {strict['every']}` when the field itself is "
                  "the result.")
-    okf = largest(EVERY_OK, "max_follow"), largest(EVERY_VISUAL, "max_follow")
+    okf = largest(EVERY_OK, "max"), largest(EVERY_VISUAL, "max")
     L.append("")
-    L.append(f"Keeping H - H_ext and refreshing H_ext every step would allow k = {okf[0]['every']} (accuracy) and "
+    L.append(f"Keeping the whole H instead (no H_ext refresh) would allow k = {okf[0]['every']} (accuracy) and "
              f"k = {okf[1]['every']} (picture).")
     if s8 is not None:
         L += ["", "Why: the error of a kept H grows with the steps since the last solve (the saw-tooth in the plot). "
-              f"Refreshing H_ext removes only part of it (at k = 8: max {s8['max']:.1e} -> {s8['max_follow']:.1e}): most "
+              f"Refreshing H_ext removes only part of it (at k = 8: max {s8['max']:.1e} kept whole -> {s8['max_follow']:.1e} refreshed): most "
               "comes from the particles' rearrangement, not from the magnet's motion. The particles move "
               f"{s8['moved']:.3f} spacings per step (RMS) and the pair coupling at one spacing goes as 1/r^3, so "
-              "the near-neighbour part of each particle's field changes by a few per cent in a few steps. "
-              "The stage keeps the whole H of the last solve (H_ext is refilled every step but a kept H does not "
-              "follow it)."]
+              "the near-neighbour part of each particle's field changes by a few per cent in a few steps."]
     with open(path, "w") as f:
         f.write("\n".join(L) + "\n")
 

@@ -111,6 +111,8 @@ class Simulation:
             from .magnetics_stage import MagneticsStage
 
             self.magnetics = MagneticsStage(self)
+        self.forces = self._force_stages(s.material)
+        self.size_vec = ti.Vector(list(map(float, self.size)))
         self.overrides: dict = {}
         self.time = 0.0
         self.steps = 0
@@ -169,7 +171,7 @@ class Simulation:
             _kick(p, dt)
             self._lap("pressure_solve")
         _drift(p, dt)
-        st.clamped = enforce_container(p, ti.Vector(list(map(float, self.size))), 0.25 * p.spacing)
+        st.clamped = enforce_container(p, self.size_vec, 0.25 * p.spacing)
         self._lap("integrate")
         st.dt, st.max_speed = dt, vmax
         self.dt = dt
@@ -178,24 +180,28 @@ class Simulation:
         self.wall_seconds += _time.perf_counter() - t0
         return dt
 
-    def _non_pressure_forces(self):
-        s, p = self.scene, self.p
-        m = s.material
+    def _force_stages(self, m):
+        """The non-pressure forces this scene needs, chosen (and imported) once."""
+        p, stages = self.p, []
         if m.viscosity > 0:
             from .viscosity import add_viscosity
 
-            add_viscosity(p, m.viscosity)
+            stages.append(lambda: add_viscosity(p, m.viscosity))
         if m.surface_tension > 0 and m.surface_tension_model == "akinci2013":
             from .surface_tension import add_akinci_surface_tension, compute_normals
 
-            compute_normals(p)
-            add_akinci_surface_tension(p, m.surface_tension)
+            stages += [lambda: compute_normals(p), lambda: add_akinci_surface_tension(p, m.surface_tension)]
         elif m.surface_tension > 0 and m.surface_tension_model == "paper":
             from .surface_tension import add_paper_surface_tension
 
-            add_paper_surface_tension(p, m.surface_tension)
+            stages.append(lambda: add_paper_surface_tension(p, m.surface_tension))
+        return stages
+
+    def _non_pressure_forces(self):
+        for stage in self.forces:
+            stage()
         if self.magnetics is not None:
-            self.magnetics.add_forces(magnet_states(s.magnets, self.time, self.overrides))
+            self.magnetics.add_forces(magnet_states(self.scene.magnets, self.time, self.overrides))
 
     def advance(self, seconds: float) -> int:
         """Step until ``seconds`` more of simulated time have passed (the last step is shortened)."""

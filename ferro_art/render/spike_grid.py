@@ -25,6 +25,14 @@ _HCLAMP = 1000.0  # |H| / H_ref clamp before the fixed-point deposit (overflow g
 FILL_PASSES = 4  # coarse cells of air filled above the fluid (4 x 4 surface cells)
 
 
+@ti.func
+def _face_offset(q):
+    """Offset to the q-th of the six face neighbours, q = 0..5: +x, -x, +y, -y, +z, -z."""
+    a = q // 2
+    s = 1 - 2 * (q % 2)
+    return ti.Vector([s if a == 0 else 0, s if a == 1 else 0, s if a == 2 else 0])
+
+
 @ti.data_oriented
 class SpikeGrid:
     """Coarse grid of field, magnetization and spike height over the container.
@@ -130,10 +138,7 @@ class SpikeGrid:
                 # 2: next to air (surface node), 1: interior
                 air = 0
                 for q in range(6):
-                    a = q // 2
-                    s = 1 - 2 * (q % 2)
-                    e = ti.Vector([s if a == 0 else 0, s if a == 1 else 0, s if a == 2 else 0])
-                    J = I + e
+                    J = I + _face_offset(q)
                     if (J >= 0).all() and (J < self.n_v).all():
                         if ti.cast(self.wsum[J], ti.f32) / _FIXED <= w_min:
                             air = 1
@@ -156,10 +161,7 @@ class SpikeGrid:
                 r = 0.0
                 d = ti.Vector([0.0, 0.0, 0.0])
                 for q in range(6):
-                    a = q // 2
-                    s = 1 - 2 * (q % 2)
-                    e = ti.Vector([s if a == 0 else 0, s if a == 1 else 0, s if a == 2 else 0])
-                    J = I + e
+                    J = I + _face_offset(q)
                     if (J >= 0).all() and (J < self.n_v).all():
                         if src_v[J] >= 1:
                             cnt += 1

@@ -170,7 +170,7 @@ class LiveLoop:
         """/ferro/preset NAME: a preset from the same folder, by name only (never an arbitrary path)."""
         safe = Path(name).name
         cand = self.preset_path.parent / (safe if safe.endswith(".toml") else safe + ".toml")
-        if safe != name.removesuffix(".toml") and safe != name or not cand.is_file():
+        if safe != name or not cand.is_file():  # a path component, or no such preset beside this one
             log.error("preset %r not found in %s", name, self.preset_path.parent)
             return
         try:

@@ -174,9 +174,15 @@ def test_convergence_history_krylov_beats_neighbours():
     assert rows_k[0]["iteration"] == 0 and len(rows_k) >= 5
     assert rows_k[-1]["rmse_vs_reference"] < 1e-5
     assert all(r["seconds"] >= 0 for r in rows_k)
-    # the residual of the full system falls monotonically for GMRES (minimal residual)
+    # GMRES minimises the residual, so it falls monotonically -- in exact arithmetic. The true
+    # residual is evaluated with a float32 all-pairs product (~380 terms a row), whose rounding
+    # (eps_f32 ~ 6e-8 times a sum of that length) sets a floor that differs from CPU to CPU: there
+    # it wanders by a few per cent. Above the floor: monotone within 0.1 %; at the floor: it stays there.
     res = [r["residual"] for r in rows_k]
-    assert all(b <= a * (1 + 1e-3) for a, b in zip(res, res[1:]))
+    floor = 1e-6  # ~ 16 eps_f32: well above the product's rounding, well below the 1e-5 asserted above
+    for a, b in zip(res, res[1:]):
+        assert b <= a * (1 + 1e-3) or b < floor, (a, b)
+    assert res[-1] < floor
     # neighbours-only never gets close (Fig. 4, error 2)
     assert min(r["rmse_vs_reference"] for r in rows_n) > 100 * rows_k[-1]["rmse_vs_reference"]
 

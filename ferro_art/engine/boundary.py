@@ -83,7 +83,8 @@ def calibrate_boundary(p, x_fluid: np.ndarray, size) -> float:
     particles of the first layer above the floor, away from the side walls. Returns gamma.
     """
     n = p.n_fluid
-    rf, rb = ti.field(ti.f32, n), ti.field(ti.f32, n)
+    # two per-step scratch fields of the particles hold the split (nothing allocated: a reset calls this)
+    rf, rb = p.factor, p.s
     split_density(p, rf, rb)
     rf, rb = rf.to_numpy(), rb.to_numpy()
     x = x_fluid

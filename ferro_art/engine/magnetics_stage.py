@@ -32,13 +32,23 @@ class MagneticsStage:
     def __init__(self, sim):
         s = sim.scene
         self.sim = sim
-        self.cfg = s.magnetization
-        self.chi = float(s.material.susceptibility)
         self.magnets = MagnetSet(max(1, len(s.magnets)))
         self.h_ext = ti.Vector.field(3, ti.f32, sim.n)
         self.h_ext_solved = ti.Vector.field(3, ti.f32, sim.n)  # H_ext that the current H was solved with
         self.solver = MagnetizationSolver(sim.n)
+        self.configure(s)
+        self.reset()
+
+    def configure(self, s):
+        """The scene's magnetics values (no field allocated)."""
+        self.cfg = s.magnetization
+        self.chi = float(s.material.susceptibility)
         self.a_max = float(self.cfg.kelvin_force_max) * 9.81
+
+    def reset(self):
+        """Forget the last solution (warm start) and the counters, as at t = 0."""
+        self.solver.reset()
+        self.h_ext_solved.fill(0.0)
         self.calls = 0
         self.last_info: dict = {}
         self.unconverged = 0  # solves that did not reach tol

@@ -261,6 +261,15 @@ class MagnetizationSolver:
         self._n_prev = -1
         self.last_info: dict = {}
 
+    def reset(self) -> None:
+        """Forget the warm start (the next solve starts cold, as the first one), in place."""
+        self.H.fill(0.0)
+        self.M.fill(0.0)
+        self._h_prev = None
+        self._b_prev = None
+        self._n_prev = -1
+        self.last_info = {}
+
     # ---- kernels -----------------------------------------------------------------------
     @ti.kernel
     def _load_positions(self, x_field: ti.template(), n: ti.i32, inv_s: ti.f32):

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
-from ..scene import lattice_counts, load_preset
+from ..scene import count_fluid_particles, lattice_counts, load_preset
 from ..scene.animation import magnet_states
 from . import backend
 from .boundary import boundary_volumes, calibrate_boundary, enforce_container, wall_particles
@@ -73,54 +73,118 @@ class StepStats:
     magnetization_converged: bool = True
 
 
+def state_shape(scene) -> tuple:
+    """What the Taichi fields and compiled kernels of a Simulation depend on.
+
+    Two scenes with the same shape share one Simulation: particle counts (fluid from the blocks,
+    boundary from the container), the spacing and rest density (compile-time constants of the
+    SPH kernels), the pressure solver and the number of magnets (the magnetics fields). All other
+    values (magnets, material constants but rho0, solver tolerances, seed) are set by reset().
+    """
+    s = scene
+    return (
+        ("fluid_particles", count_fluid_particles(s)),
+        ("container", tuple(float(c) for c in s.container.size)),
+        ("spacing", float(s.particles.spacing)),
+        ("rest_density", float(s.material.rest_density)),
+        ("pressure", s.solver.pressure),
+        ("magnets", len(s.magnets)),
+    )
+
+
+def _shape_diff(a, b) -> str:
+    return ", ".join(f"{k}: {va!r} -> {vb!r}" for (k, va), (_, vb) in zip(a, b) if va != vb) or "same shape"
+
+
 class Simulation:
     """SPH ferrofluid. ``Simulation(scene_or_path, arch="auto")``; ``step()``, ``advance(seconds)``."""
 
     def __init__(self, scene, arch: str = "auto"):
         if not hasattr(scene, "solver"):
             scene = load_preset(scene)
-        self.scene = scene
         self.arch = backend.init(arch)
-        s = scene
+        self.scene = s = scene
         dx = s.particles.spacing
         self.h = SUPPORT * dx
         self.size = np.asarray(s.container.size, np.float32)
+        self.shape = state_shape(s)
         xf = fluid_positions(s)
         xb = wall_particles(self.size, dx).astype(np.float32)
         self.n = len(xf)
         pad = self.h
+        # every Taichi field of the scene is allocated here, once: reset() and a reload of a scene
+        # of the same shape (state_shape) write into them, so the kernels compiled for these
+        # fields are reused (a new field instance would compile every kernel again: ~2-20 s)
         self.p = p = Particles(self.n, len(xb), dx, self.h, s.material.rest_density, -pad * np.ones(3), self.size + pad)
-        x = np.concatenate([xf, xb])
-        p.x.from_numpy(x)
-        p.vol.from_numpy(np.full(len(x), p.V0, np.float32))
-        p.neighbours()
-        boundary_volumes(p)
-        self.boundary_gamma = calibrate_boundary(p, xf, self.size)
-        self.gravity = ti.Vector(list(s.solver.gravity))
-        g = float(np.linalg.norm(s.solver.gravity))
-        depth = max(b.max[2] - b.min[2] for b in s.fluid)
-        self.sound_speed = s.solver.stiffness * np.sqrt(max(g, 1e-3) * max(depth, dx)) if s.solver.pressure == "wcsph" else 0.0
+        self._xb = xb
+        self.pressure = None
         if s.solver.pressure == "dfsph":
             from .pressure_dfsph import DFSPH
 
             self.pressure = DFSPH(p, s.solver)
-        else:
-            self.pressure = None
         self.magnetics = None
         if s.magnets:  # only a scene with magnets pays for magnetics (compile and run)
             from .magnetics_stage import MagneticsStage
 
             self.magnetics = MagneticsStage(self)
-        self.forces = self._force_stages(s.material)
         self.size_vec = ti.Vector(list(map(float, self.size)))
+        self.profile = False  # benchmarks set True: per-stage times in self.timings (seconds, summed)
+        self.resets = 0
+        self._configure(s)
+        self._initial_state(xf)
+
+    def _configure(self, s):
+        """The scene's values (no field is allocated): forces, gravity, solver settings."""
+        self.scene = s
+        self.gravity = ti.Vector(list(s.solver.gravity))
+        g = float(np.linalg.norm(s.solver.gravity))
+        depth = max(b.max[2] - b.min[2] for b in s.fluid)
+        dx = self.p.spacing
+        self.sound_speed = s.solver.stiffness * np.sqrt(max(g, 1e-3) * max(depth, dx)) if s.solver.pressure == "wcsph" else 0.0
+        if self.pressure is not None:
+            self.pressure.cfg = s.solver
+        if self.magnetics is not None:
+            self.magnetics.configure(s)
+        self.forces = self._force_stages(s.material)
+
+    def _initial_state(self, xf):
+        """Particles at their start positions, at rest; every warm start and counter cleared."""
+        p = self.p
+        p.x.from_numpy(np.concatenate([xf, self._xb]))
+        p.vol.fill(p.V0)
+        p.v.fill(0.0)
+        p.a.fill(0.0)
+        p.k.fill(0.0)  # DFSPH warm starts
+        p.kv.fill(0.0)
+        p.neighbours()
+        boundary_volumes(p)
+        self.boundary_gamma = calibrate_boundary(p, xf, self.size)
+        if self.magnetics is not None:
+            self.magnetics.reset()
         self.overrides: dict = {}
         self.time = 0.0
         self.steps = 0
-        self.dt = s.solver.max_dt * 0.1
+        self.dt = self.scene.solver.max_dt * 0.1
         self.stats = StepStats()
         self.wall_seconds = 0.0
-        self.profile = False  # benchmarks set True: per-stage times in self.timings (seconds, summed)
         self.timings: dict = {}
+
+    def compatible(self, scene) -> bool:
+        """True when ``scene`` fits the fields allocated here (see :func:`state_shape`)."""
+        return state_shape(scene) == self.shape
+
+    def reset(self, scene=None) -> None:
+        """Back to t = 0 in place: no field is allocated, no kernel compiled.
+
+        ``scene``: another scene of the same shape (a hot reload that changed values: magnets,
+        viscosity, solver tolerances, seed, ...) to continue with; ValueError when it does not fit.
+        """
+        if scene is not None:
+            if not self.compatible(scene):
+                raise ValueError("scene does not fit this Simulation's fields: " + _shape_diff(self.shape, state_shape(scene)))
+            self._configure(scene)
+        self._initial_state(fluid_positions(self.scene))
+        self.resets += 1
 
     # ---- one step -------------------------------------------------------------------------
     def _lap(self, stage):

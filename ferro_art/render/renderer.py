@@ -67,10 +67,39 @@ class Renderer:
 
     def __init__(self, render_cfg, container_size, n_max, spikes_cfg=None, material=None, *,
                  particle_spacing=None, smoothing=0.8, applied_field=False, aa=True, gravity=9.81):
-        self.cfg = render_cfg
         self.size = np.asarray(container_size, float)
         self.n_max = int(n_max)
         self.width, self.height = int(render_cfg.width), int(render_cfg.height)
+        self.smoothing = float(smoothing)
+        self.aa_threshold = 0.25  # luma step (display space) to a neighbour that triggers AA
+        self.aa_depth_jump = 0.02  # relative jump of the fluid's distance that triggers AA
+        self.spacing = None if particle_spacing is None else float(particle_spacing)
+        self.surface = None
+        self.spike_grid = None
+        self.timings = {}
+        self.profile = False  # True: ti.sync() between stages and fill self.timings (ms)
+        self.last_aa_pixels = 0
+        self._x = None
+        self._h = None
+        self.configure(render_cfg, spikes_cfg, material, applied_field=applied_field, aa=aa, gravity=gravity)
+        if self.spacing is not None:
+            self._build(self.spacing)
+
+    def shape(self) -> tuple:
+        """What this renderer's fields and compiled kernels depend on (everything else: configure)."""
+        return (self.width, self.height, int(self.cfg.grid), tuple(float(c) for c in self.size),
+                self.spacing, self.smoothing, self.n_max)
+
+    def configure(self, render_cfg, spikes_cfg=None, material=None, *, applied_field=False, aa=True, gravity=9.81):
+        """Set the scene's look (camera, light, material, spikes) without allocating anything.
+
+        The frame size and ``render_cfg.grid`` must stay as built (see :meth:`shape`).
+        """
+        if (int(render_cfg.width), int(render_cfg.height)) != (self.width, self.height):
+            raise ValueError("configure can not change the frame size; build a new Renderer")
+        if self.surface is not None and int(render_cfg.grid) != int(self.cfg.grid):
+            raise ValueError("configure can not change render.grid; build a new Renderer")
+        self.cfg = render_cfg
         self.spikes_enabled = spikes_cfg is not None and bool(_get(spikes_cfg, "enabled", True))
         self.spikes_cfg = SimpleNamespace(**{k: _get(spikes_cfg, k, v) for k, v in _SPIKE_DEFAULTS.items()})
         mat = {k: float(_get(material, k, v)) for k, v in _MATERIAL_DEFAULTS.items()}
@@ -80,21 +109,13 @@ class Renderer:
         self.Mc = sp.critical_magnetization(mat["rest_density"], mat["outer_density"], self.g,
                                             mat["surface_tension"], mat["susceptibility"])
         self.lambda_c = sp.critical_wavelength(d_rho, self.g, mat["surface_tension"])
-        self.smoothing = float(smoothing)
         self.applied_field = bool(applied_field)
         self.aa = bool(aa)
-        self.aa_threshold = 0.25  # luma step (display space) to a neighbour that triggers AA
-        self.aa_depth_jump = 0.02  # relative jump of the fluid's distance that triggers AA
-        self.spacing = None if particle_spacing is None else float(particle_spacing)
-        self.surface = None
-        self.camera = None
-        self.timings = {}
-        self.profile = False  # True: ti.sync() between stages and fill self.timings (ms)
-        self.last_aa_pixels = 0
-        self._x = None
-        self._h = None
-        if self.spacing is not None:
-            self._build(self.spacing)
+        self.camera = None  # set up again on the next frame (the target may come from the positions)
+        if self.spike_grid is not None:
+            self.spike_grid.configure(self.Mc, self.lambda_c, self.material.susceptibility, self.spikes_cfg,
+                                      applied_field=self.applied_field)
+            self.spike_grid.reset()
 
     # ------------------------------------------------------------------ setup
     def _build(self, spacing):
@@ -203,8 +224,10 @@ class Renderer:
 
     def reset_spikes(self):
         """Forget the spike state (as after a long time without field)."""
-        if self.surface is not None:
+        if self.spike_grid is not None:
             self.spike_grid.reset()
+
+    reset = reset_spikes  # the renderer's only time-dependent state is the spikes'
 
     def render_numpy(self, positions, h=None, t=0.0, dt=1.0 / 30.0):
         """Convenience: positions (n, 3) and optional field h (n, 3) as numpy arrays."""

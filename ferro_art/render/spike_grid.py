@@ -47,10 +47,7 @@ class SpikeGrid:
         self.surf = surface
         self.shape = tuple(b + 1 for b in surface.block_shape)
         self.dxc = surface.dx * BLOCK
-        self.Mc, self.lambda_c, self.chi = float(Mc), float(lambda_c), float(chi)
-        self.cfg = spikes_cfg
-        self.m_per_h = chi / (1.0 + chi) if applied_field else chi
-        self.h_ref = self.Mc / max(self.m_per_h, 1e-12)  # |H| giving M = Mc
+        self.configure(Mc, lambda_c, chi, spikes_cfg, applied_field)
         self.wsum = ti.field(ti.i64, shape=self.shape)
         self.hsum = ti.Vector.field(3, ti.i64, shape=self.shape)
         self.ratio = ti.field(ti.f32, shape=self.shape)  # M / Mc
@@ -72,6 +69,14 @@ class SpikeGrid:
         self.origin = None
         self.max_height = 0.0
         self.mean_dir = np.array([0.0, 0.0, 1.0])
+
+    def configure(self, Mc, lambda_c, chi, spikes_cfg, applied_field=False):
+        """Onset values and [spikes] settings: plain values handed to the kernels as arguments,
+        so a new scene's material and spikes need no new fields or compiled kernels."""
+        self.Mc, self.lambda_c, self.chi = float(Mc), float(lambda_c), float(chi)
+        self.cfg = spikes_cfg
+        self.m_per_h = chi / (1.0 + chi) if applied_field else chi
+        self.h_ref = self.Mc / max(self.m_per_h, 1e-12)  # |H| giving M = Mc
 
     @ti.kernel
     def _clear(self):

@@ -79,12 +79,11 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
     img = None
     try:
         for k in range(frames):
+            overrides = {}
             if audio is not None:
                 i, ov = audio.override_at_frame(k)
-                pipe.sim.set_overrides(resolve_overrides(scene.magnets, pipe.sim.time, {i: ov}))
-            if k > 0:
-                pipe.sim.advance(k / fps - pipe.sim.time)
-            img = pipe.render(1.0 / fps)
+                overrides = resolve_overrides(scene.magnets, pipe.sim.time, {i: ov})
+            img, _ = pipe.frame(overrides, (k / fps - pipe.sim.time) if k > 0 else 0.0, 1.0 / fps)
             if png:
                 iio.imwrite(folder / f"frame_{k:05d}.png", img)
             else:

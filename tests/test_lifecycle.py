@@ -1,0 +1,91 @@
+"""State that lives as long as the show: reset in place, reload values into the same fields.
+
+A reset or a same-shape reload must (1) allocate no Taichi field (the SNode tree count stays), so
+memory and kernel caches stay flat over a show, and (2) start exactly where a fresh build starts:
+the same frames bit for bit (on this machine: the engine is deterministic per CPU and build).
+"""
+import numpy as np
+import pytest
+from taichi.lang import impl
+
+from ferro_art.run.pipeline import Pipeline
+from ferro_art.scene import load_preset
+
+PRESET = "presets/live.toml"  # magnets, all-pairs magnetization, spikes: every stage of a frame
+
+
+def _scene(**magnet):
+    raw = load_preset(PRESET).to_dict()
+    raw["render"].update(width=96, height=64)
+    raw["magnets"][0].update(magnet)
+    return load_preset(raw)
+
+
+def _trees():
+    return impl.get_runtime().prog.get_snode_tree_size()
+
+
+def _run(pipe, frames=4, fps=15.0):
+    imgs = []
+    for _ in range(frames):
+        img, info = pipe.frame({}, 1.0 / fps, 1.0 / fps)
+        imgs.append(img)
+    return pipe.sim.positions().copy(), pipe.field.to_numpy()[: pipe.sim.n].copy(), imgs
+
+
+@pytest.fixture(scope="module")
+def pipe():
+    p = Pipeline(_scene(), arch="cpu")
+    p.warm_up(1.0 / 15.0)
+    return p
+
+
+def test_reset_replays_the_same_frames_and_allocates_nothing(pipe):
+    pipe.reset()
+    x1, h1, im1 = _run(pipe)
+    trees = _trees()
+    for _ in range(5):
+        pipe.reset()
+    pipe.reset()
+    x2, h2, im2 = _run(pipe)
+    assert _trees() == trees, "a reset allocated Taichi fields"
+    assert pipe.sim.time == pytest.approx(4 / 15.0)
+    assert np.array_equal(x1, x2) and np.array_equal(h1, h2)
+    assert all(np.array_equal(a, b) for a, b in zip(im1, im2))
+    # and the run moved something: a reset that did nothing would pass the lines above too
+    assert not np.array_equal(x1, fluid_start(pipe))
+
+
+def fluid_start(pipe):
+    from ferro_art.engine.simulation import fluid_positions
+
+    return fluid_positions(pipe.scene)
+
+
+def test_reload_of_the_same_shape_matches_a_fresh_build(pipe):
+    # a hot reload that changed values only (magnet strength and position, viscosity, seed)
+    raw = _scene(strength=0.9, position=[0.018, 0.021, -0.011]).to_dict()
+    raw["material"]["viscosity"] = 3e-5
+    raw["seed"] = 7
+    new = load_preset(raw)
+    assert pipe.compatible(new)
+    trees = _trees()
+    pipe.reset(new)
+    assert _trees() == trees, "a same-shape reload allocated Taichi fields"
+    x1, h1, im1 = _run(pipe)
+    fresh = Pipeline(new, arch="cpu")
+    x2, h2, im2 = _run(fresh)
+    assert np.array_equal(x1, x2) and np.array_equal(h1, h2)
+    assert all(np.array_equal(a, b) for a, b in zip(im1, im2))
+    # back to the first scene: the reused pipeline forgets the reload completely
+    pipe.reset(_scene())
+    assert pipe.sim.scene.magnets[0].strength == _scene().magnets[0].strength and pipe.sim.time == 0.0
+
+
+def test_a_new_shape_is_refused(pipe):
+    raw = _scene().to_dict()
+    raw["fluid"][0]["max"][2] = 0.010  # one more layer: more particles
+    bigger = load_preset(raw)
+    assert not pipe.compatible(bigger)
+    with pytest.raises(ValueError, match="shape"):
+        pipe.reset(bigger)

@@ -1,6 +1,8 @@
 """Sinks with the real ffmpeg of imageio-ffmpeg, a real HTTP preview and real UDP."""
 import io
+import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -141,7 +143,7 @@ def test_killed_ffmpeg_leaves_a_playable_prefix(tmp_path):
     proc.kill()
     proc.wait(timeout=10)
     _, frames = decoded(p)
-    # x264 keeps up to lookahead + B-frames + threads frames (18 at veryfast, measured); allow 30
+    # x264 keeps up to lookahead + threads frames (15 at veryfast without B-frames, measured); allow 30
     assert n - 30 <= len(frames) < n, len(frames)
     assert [grey_index(f) for f in frames] == [i % 32 for i in range(len(frames))]
 
@@ -157,8 +159,8 @@ def test_mp4_with_audio_track_has_both_streams(tmp_path):
     info = probe(p)
     assert len(info["video"]) == 1 and len(info["audio"]) == 1 and info["audio"][0]["codec"] == "aac"
     assert imageio_ffmpeg.count_frames_and_secs(str(p))[0] == n
-    # AAC codes 1024-sample blocks (46 ms at 22.05 kHz) after a priming block, and a fragmented
-    # MP4 has no edit list to hide them: the audio ends within 2 blocks (0.1 s) of 2 s
+    # decoded, the AAC blocks (1024 samples, 46 ms at 22.05 kHz) end within 2 blocks (0.1 s) of 2 s;
+    # the stream's timestamps end at 2 s exactly (tests/test_av_sync.py)
     assert audio_seconds(p) == pytest.approx(n / FPS, abs=0.1)
     # without a duration, -shortest ends the file; ffmpeg may drop the last 1-2 video frames there
     p2 = tmp_path / "short.mp4"
@@ -364,3 +366,130 @@ def test_raw_sink_writes_bytes_in_order():
         s.write(frame(i))
     s.close()
     assert buf.getvalue() == b"".join(frame(i).tobytes() for i in range(3))
+
+
+PREVIEW_SERVER = """
+import logging, sys, time, threading
+import numpy as np
+sys.path.insert(0, {root!r})
+logging.basicConfig(level=logging.DEBUG, stream=sys.stderr, format="%(levelname)s %(name)s %(message)s")
+from ferro_art.io.sinks import MjpegPreview
+pv = MjpegPreview(port=0)
+pv.set_stats({{"fps": 30.0, "ms": {{"frame": 3.0}}}})
+stop = threading.Event()
+def produce():
+    rng = np.random.default_rng(0)
+    while not stop.is_set():
+        pv.write(rng.integers(0, 256, (240, 320, 3), np.uint8))  # noise: big JPEGs, sends fill buffers
+        time.sleep(0.01)
+threading.Thread(target=produce, daemon=True).start()
+print(pv.address[1], flush=True)
+sys.stdin.readline()
+stop.set()
+pv.close()
+print("closed", file=sys.stderr, flush=True)
+"""
+
+
+def _reset(sock):
+    """Close with an RST instead of a FIN (SO_LINGER 0): the abrupt end of a killed browser tab."""
+    import struct
+
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+    sock.close()
+
+
+def test_preview_viewers_that_disconnect_leave_no_traceback():
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.Popen([sys.executable, "-c", PREVIEW_SERVER.format(root=root)], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        port = int(proc.stdout.readline())
+        addr = ("127.0.0.1", port)
+        for path in ("/stream.mjpg", "/", "/stats.json", "/nope"):
+            for how in ("read then reset", "read then close", "reset before reading"):
+                s = socket.create_connection(addr, timeout=5)
+                s.sendall(f"GET {path} HTTP/1.0\r\n\r\n".encode())
+                if how != "reset before reading":
+                    assert s.recv(64).startswith(b"HTTP/1.0 ")
+                (s.close if how == "read then close" else lambda: _reset(s))()
+                time.sleep(0.15)  # let the server side hit the dead socket
+        s = socket.create_connection(addr, timeout=5)
+        s.sendall(b"GET /stats.js")  # half a request, then gone
+        time.sleep(0.1)
+        _reset(s)
+        time.sleep(0.3)
+        # the server still serves, and /stats.json is exactly what set_stats got
+        assert json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/stats.json", timeout=5).read()) == \
+            {"fps": 30.0, "ms": {"frame": 3.0}}
+        _, err = proc.communicate("\n", timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err and "Exception occurred" not in err, err
+    assert "WARNING" not in err and "ERROR" not in err, err
+    assert "closed" in err
+    # the disconnects were seen, as debug lines (a stream viewer that left, a reply that failed)
+    assert "DEBUG ferro_art.io.sinks preview: stream viewer 127.0.0.1 left" in err, err
+    assert err.count("DEBUG ferro_art.io.sinks preview:") >= 12, err
+
+
+def _page_script():
+    from ferro_art.io.sinks import _PAGE
+
+    page = _PAGE.decode()
+    return page[page.index("<script>") + len("<script>"): page.index("</script>")]
+
+
+STATS = {
+    "frame": 12, "fps": 29.9712, "paused": False, "latency_ms": None, "preset": "presets/live.toml",
+    "ms": {"sim.neighbours": 3.1, "sim.pressure": 11.25, "render.march": 20.0},
+    "osc": {"received": 5, "accepted": 4, "rejected": 1, "rejected_by_reason": {"range": 1}},
+    "magnets": [{"position": [0.02, 0.02, -0.012], "strength": 0.5, "on": True, "type": "dipole"},
+                {"position": [0.0, 0.0, -0.02], "strength": 0.0, "on": False, "type": "coil"}],
+    "magnetization": {"iterations": 7, "converged": True, "unconverged_solves": 0, "reason": ""},
+    "sinks": [{"frames_in": 10, "drops": 2, "connected": True, "last_error": ""}],
+    "empty": [], "tags": ["a", "b"], "deep": {"a": {"b": [{"c": [1, 2]}, {"d": {"e": 0.5}}]}},
+}
+
+
+@pytest.mark.skipif(not shutil.which("node"), reason="node not installed")
+def test_preview_page_shows_nested_stats_readably():
+    """The page's own JavaScript (run by node) turns the stats into text lines: nothing prints as
+    [object Object], nested values are spelled out."""
+    code = _page_script() + "\nconsole.log(JSON.stringify(statsLines(JSON.parse(process.argv[1]))));"
+    r = subprocess.run(["node", "-e", code, json.dumps(STATS)], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stderr
+    lines = [" ".join(f"{k} {t}" for k, t in line) for line in json.loads(r.stdout)]
+    print("\n".join(lines))
+    text = "\n".join(lines)
+    assert "[object Object]" not in text and "undefined" not in text
+    assert lines[0] == "frame 12 fps 29.971 paused false latency_ms - preset presets/live.toml"
+    assert "ms: sim.neighbours 3.1 \u00b7 sim.pressure 11.25 \u00b7 render.march 20" in lines
+    assert "osc: received 5 \u00b7 accepted 4 \u00b7 rejected 1 \u00b7 rejected_by_reason {range 1}" in lines
+    assert "magnets #0: position (0.02, 0.02, -0.012) \u00b7 strength 0.5 \u00b7 on true \u00b7 type dipole" in lines
+    assert "magnets #1: position (0, 0, -0.02) \u00b7 strength 0 \u00b7 on false \u00b7 type coil" in lines
+    assert "sinks #0: frames_in 10 \u00b7 drops 2 \u00b7 connected true \u00b7 last_error " in lines
+    assert "empty: ()" in lines and "tags: (a, b)" in lines
+    assert "deep: a {b [#0 c (1, 2)  |  #1 d {e 0.5}]}" in lines
+
+
+def _chromium():
+    return shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+
+
+@pytest.mark.skipif(not _chromium(), reason="no chromium")
+def test_preview_page_in_headless_chromium(tmp_path):
+    """The page as a browser shows it (DOM after its first poll of /stats.json)."""
+    with MjpegPreview(port=0) as pv:
+        pv.write(frame(3, 320, 192))
+        pv.set_stats(STATS)
+        # --timeout stops the (endless) MJPEG load after 3 s, then the DOM is dumped
+        r = subprocess.run([_chromium(), "--headless", "--no-sandbox", "--disable-gpu", f"--user-data-dir={tmp_path}",
+                            "--timeout=3000", "--dump-dom", pv.url], capture_output=True, text=True, timeout=60)
+    dom = r.stdout
+    stats = dom[dom.index('<div id="s">'): dom.index("<script>")]
+    assert "<b>magnets #0: </b>position (0.02, 0.02, -0.012) \u00b7 strength 0.5" in stats, (stats, r.stderr[-2000:])
+    assert "[object Object]" not in stats and "<b>ms: </b>sim.neighbours 3.1" in stats

@@ -1,77 +1,257 @@
-"""Live loop: sustained fps delivered and OSC input-to-frame latency.
+"""A show, measured like a performer runs it: a real `ferro-art live` process, a real OSC client,
+and an independent reader of the frames it streams.
 
-    python benchmarks/bench_live.py [PRESET] [--seconds 15] [--render-scale 1.0] [--fps F]
+    python benchmarks/bench_live.py [PRESET] [--steady 15] [--resets 100] [--switches 20] [--reloads 10]
+                                    [--burst 20000] [--quick]
 
-Runs `ferro-art live` in-process (OSC on an ephemeral loopback port, no sink) while a
-python-osc client moves magnet 0 every 0.37 s; latency = message received -> end of the first
-frame rendered with it (what a viewer sees one sink hand-off later). Prints the per-second stats
-lines of the loop and a summary: median / max fps, median / p90 latency, ms per stage.
+The preset (default presets/live.toml) is copied with a second preset of another shape (one
+more layer of fluid, another magnet strength) into a temporary folder: that folder is the show.
+The live process streams raw RGB to its stdout (`--stream -`); this script reads it frame by frame
+and stamps each frame as it arrives, so fps and stalls are what a receiver sees. Phases:
+
+1. steady: OSC moves magnet 0 every 0.37 s -> delivered fps, input-to-frame latency, realtime
+   (simulated seconds per wall second, from /stats.json).
+2. resets (/ferro/reset every 0.25 s), switches (/ferro/preset A <-> B every 1 s), reloads (the
+   playing preset's file rewritten with a new magnet strength every 1.5 s).
+   -> the worst 3-second window against the steady rate, the longest frame gap after each kind
+   of event, resident memory before/after (VmRSS of the live process), builds (must stay at the
+   number prepared at start).
+3. burst: an unpaced burst of --burst messages from a separate client process; received, kernel
+   drops, and whether the last value was applied.
 """
 import argparse
+import json
+import os
+import re
+import signal
 import statistics
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
 
 from pythonosc.udp_client import SimpleUDPClient
 
-from ferro_art.run.live import LiveLoop
-
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def rss_mb(pid):
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+
+
+def free_port():
+    import socket
+
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p
+
+
+def set_strength(text, factor=None, value=None):
+    """The first magnet's strength times ``factor`` (or set to ``value``)."""
+    def sub(m):
+        v = value if value is not None else float(m.group(1)) * factor
+        return f"strength = {v:g}"
+    return re.sub(r"^strength = ([0-9.e+-]+)", sub, text, count=1, flags=re.M)
+
+
+def make_show(preset: Path, folder: Path):
+    text = preset.read_text()
+    a = folder / "a.toml"
+    a.write_text(text)
+    # B: another shape (one more layer of fluid) and another magnet strength
+    b_text = re.sub(r"^max = \[([^,]+), ([^,]+), ([^\]]+)\]", lambda m: f"max = [{m.group(1)}, {m.group(2)}, "
+                    f"{float(m.group(3)) * 1.25:g}]", text, count=1, flags=re.M)
+    b_text = set_strength(b_text, 1.5)
+    assert b_text != text, "could not derive the second preset"
+    (folder / "b.toml").write_text(b_text)
+    return a
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("preset", nargs="?", default=str(ROOT / "presets" / "live.toml"))
-    ap.add_argument("--seconds", type=float, default=15.0)
-    ap.add_argument("--render-scale", type=float, default=None, help="default: the preset's render.live_scale")
-    ap.add_argument("--fps", type=float, default=None)
+    ap.add_argument("--steady", type=float, default=15.0)
+    ap.add_argument("--resets", type=int, default=100)
+    ap.add_argument("--switches", type=int, default=20)
+    ap.add_argument("--reloads", type=int, default=10)
+    ap.add_argument("--burst", type=int, default=20000)
+    ap.add_argument("--quick", action="store_true", help="short phases (a smoke run)")
     ap.add_argument("--arch", default="auto")
     a = ap.parse_args()
-    loop = LiveLoop(a.preset, arch=a.arch, fps=a.fps, osc="127.0.0.1:0", render_scale=a.render_scale)
-    samples, lat = [], []
-    stop = threading.Event()
+    if a.quick:
+        a.steady, a.resets, a.switches, a.reloads, a.burst = 5.0, 10, 4, 2, 2000
+    tmp = Path(tempfile.mkdtemp(prefix="ferro-bench-live-"))
+    show_a = make_show(Path(a.preset), tmp)
+    stats_file = tmp / "stats.json"
+    port = free_port()
+    cmd = [sys.executable, "-m", "ferro_art.cli", "live", str(show_a), "--osc", f"127.0.0.1:{port}",
+           "--stream", "-", "--stats-file", str(stats_file), "--arch", a.arch]
+    t_launch = time.monotonic()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp, bufsize=0)
+    err_lines = []
+    threading.Thread(target=lambda: [err_lines.append(l.decode(errors="replace").rstrip()) for l in proc.stderr],
+                     daemon=True).start()
 
-    def client():
-        c = SimpleUDPClient("127.0.0.1", loop.osc.port)
-        k = 0
-        while not stop.is_set():
-            c.send_message("/ferro/magnet/0/position", [0.3 + 0.4 * (k % 2), 0.5, 0.3])
-            k += 1
-            stop.wait(0.37)
+    def stats():
+        try:
+            return json.loads(stats_file.read_text())
+        except (OSError, ValueError):
+            return {}
 
-    def watch():
-        last = None
-        while not stop.is_set():
-            st = loop.stats
-            if st and st is not last:
-                last = st
-                samples.append(st["fps"])
-                if st["latency_ms"] is not None:
-                    lat.append(st["latency_ms"])
-            time.sleep(0.05)
+    # the frame size comes from the preset (render.width x height); the reader needs it
+    from ferro_art.scene import load_preset
 
-    threading.Thread(target=client, daemon=True).start()
-    threading.Thread(target=watch, daemon=True).start()
-    loop.max_frames = None
-    timer = threading.Timer(a.seconds, loop.stop_event.set)
-    timer.start()
+    sc = load_preset(show_a)
+    w, h = sc.render.width, sc.render.height
+    fsize = w * h * 3
+    stamps = []
+
+    def reader():
+        buf = proc.stdout
+        while True:
+            got = 0
+            while got < fsize:
+                chunk = buf.read(fsize - got)
+                if not chunk:
+                    return
+                got += len(chunk)
+            stamps.append(time.monotonic())
+
+    threading.Thread(target=reader, daemon=True).start()
+    while not stamps or not stats().get("show"):
+        if proc.poll() is not None:
+            print("\n".join(err_lines[-20:]))
+            raise SystemExit("live process ended before its first frame")
+        time.sleep(0.1)
+    t_first = stamps[0]
+    st0 = stats()
+    print(f"show prepared and first frame after {t_first - t_launch:.1f} s; show {st0.get('show')}; "
+          f"builds {st0.get('events', {}).get('builds')}")
+    c = SimpleUDPClient("127.0.0.1", port)
+    events = []  # (kind, t)
+
+    # 1. steady
+    time.sleep(1.0)
+    rss_before = rss_mb(proc.pid)
     t0 = time.monotonic()
-    loop.run()
-    stop.set()
-    wall = time.monotonic() - t0
-    loop.close()
-    st = loop.stats
-    w, h = loop.out_size
-    print(f"\npreset={a.preset} out={w}x{h} render_scale={a.render_scale} target_fps={loop.fps:g} arch={loop.pipe.sim.arch}")
-    print(f"frames={loop.frame} in {wall:.1f} s -> {loop.frame / wall:.2f} fps overall; per-second fps median "
-          f"{statistics.median(samples[1:] or samples):.2f} (first second excluded: compile)")
-    if lat:
-        lat_sorted = sorted(lat)
-        print(f"input-to-frame latency: median {statistics.median(lat):.0f} ms, p90 {lat_sorted[int(0.9 * (len(lat) - 1))]:.0f} ms, "
-              f"max {max(lat):.0f} ms over {len(lat)} windows")
-    print("ms per stage (last window):", ", ".join(f"{k} {v:.1f}" for k, v in st["ms"].items()))
-    print(f"sim steps per frame {st['sim_steps_per_frame']}, slow-motion frames in window {st['slow_motion_frames']}")
+    lat, rt = [], []
+    k = 0
+    while time.monotonic() - t0 < a.steady:
+        c.send_message("/ferro/magnet/0/position", [0.3 + 0.4 * (k % 2), 0.5, 0.3])
+        k += 1
+        time.sleep(0.37)
+        st = stats()
+        if st.get("latency_ms") is not None:
+            lat.append(st["latency_ms"])
+        if st.get("realtime"):
+            rt.append(st["realtime"])
+    t1 = time.monotonic()
+    steady = [s for s in stamps if t0 <= s < t1]
+    steady_fps = len(steady) / (t1 - t0)
+    st = stats()
+    print(f"steady: {steady_fps:.2f} fps delivered (target {st.get('target_fps')}), realtime median "
+          f"{statistics.median(rt) if rt else float('nan'):.3f}, latency median "
+          f"{statistics.median(lat) if lat else float('nan'):.0f} ms p90 "
+          f"{sorted(lat)[int(0.9 * (len(lat) - 1))] if lat else float('nan'):.0f} ms; "
+          f"dt {st.get('dt_ms')} ms ({st.get('dt_limit')}), steps/frame {st.get('sim_steps_per_frame')}; "
+          f"ms {st.get('ms')}")
+
+    # 2. resets, switches, reloads
+    t_stress0 = time.monotonic()
+    for _ in range(a.resets):
+        c.send_message("/ferro/reset", [])
+        events.append(("reset", time.monotonic()))
+        time.sleep(0.25)
+    names = ["b", "a"]
+    for i in range(a.switches):
+        c.send_message("/ferro/preset", names[i % 2])
+        events.append(("switch", time.monotonic()))
+        time.sleep(1.0)
+    if a.switches % 2:  # back on a.toml for the reloads
+        c.send_message("/ferro/preset", "a")
+        time.sleep(1.0)
+    base = show_a.read_text()
+    for i in range(a.reloads):
+        s = 0.3 + 0.05 * i
+        new_text = set_strength(base, value=s)
+        assert new_text != base
+        show_a.write_text(new_text)
+        events.append(("reload", time.monotonic()))
+        time.sleep(1.5)
+    t_stress1 = time.monotonic()
+    time.sleep(1.0)
+    rss_after = rss_mb(proc.pid)
+    st = stats()
+    ev = st.get("events", {})
+    # worst 3-s window of delivered frames during the stress phases
+    win = 3.0
+    during = [s for s in stamps if t_stress0 <= s <= t_stress1]
+    worst = min((sum(1 for s in during if t <= s < t + win) for t in
+                 [t_stress0 + 0.25 * i for i in range(int((t_stress1 - t_stress0 - win) / 0.25) + 1)]), default=0)
+    print(f"stress: {ev.get('resets')} resets, {ev.get('switches')} switches, {ev.get('reloads')} reloads applied "
+          f"(sent {a.resets}/{a.switches}/{a.reloads}); builds {ev.get('builds')} (at start {st0.get('events', {}).get('builds')})")
+    print(f"worst {win:.0f}-s window: {worst} frames = {worst / (win * steady_fps) * 100:.0f} % of steady "
+          f"({win * steady_fps:.1f}); overall {len(during) / (t_stress1 - t_stress0):.2f} fps")
+
+    def gap_after(kind):
+        gaps = []
+        for kd, te in events:
+            if kd != kind:
+                continue
+            fr = [s for s in stamps if te - 0.2 <= s <= te + 1.0]
+            gaps.append(max((b - a_ for a_, b in zip(fr, fr[1:])), default=float("nan")))
+        return gaps
+
+    for kind in ("reset", "switch", "reload"):
+        g = gap_after(kind)
+        if g:
+            print(f"longest frame gap within 1 s after a {kind}: max {max(g) * 1e3:.0f} ms, median "
+                  f"{statistics.median(g) * 1e3:.0f} ms (steady period {1e3 / steady_fps:.0f} ms)")
+    print(f"resident memory: {rss_before:.0f} MB before, {rss_after:.0f} MB after "
+          f"({(rss_after / rss_before - 1) * 100:+.1f} %)")
+
+    # 3. burst
+    if a.burst:
+        before = stats().get("osc", {})
+        code = (
+            "import sys\nfrom pythonosc.udp_client import SimpleUDPClient\n"
+            f"c = SimpleUDPClient('127.0.0.1', {port})\n"
+            f"n = {a.burst}\n"
+            "for i in range(n):\n    c.send_message('/ferro/magnet/0/strength', (i + 1) / n)\n"
+        )
+        tb = time.monotonic()
+        subprocess.run([sys.executable, "-c", code], check=True)
+        sent_s = time.monotonic() - tb
+        time.sleep(3.0)
+        after = stats().get("osc", {})
+        got = after.get("received", 0) - before.get("received", 0)
+        drops = (after.get("kernel_drops") or 0) - (before.get("kernel_drops") or 0)
+        mag = stats().get("magnets", [{}])[0]
+        # normalized 1.0 = the top of the range: twice the preset's strength (docs/osc.md)
+        top = 2 * sc.magnets[0].strength
+        print(f"burst: {a.burst} messages in {sent_s:.2f} s; received {got} ({got / a.burst * 100:.1f} %), kernel drops "
+              f"{drops}; last value applied: {abs(mag.get('strength', 0) - top) < 1e-6 * max(1, abs(top))} "
+              f"(strength {mag.get('strength')} SI, expected {top})")
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+    print(f"live process exit code {proc.returncode}")
+    tb = [l for l in err_lines if "Traceback" in l]
+    if tb:
+        print("stderr had a traceback:\n" + "\n".join(err_lines[-30:]))
 
 
 if __name__ == "__main__":

@@ -150,6 +150,18 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--frames", type=int, default=None, help="stop after N frames (default: run until SIGINT/SIGTERM)")
     g.add_argument("--seconds", type=float, default=None, help="stop after S seconds of frames")
     lv.add_argument("--stats-file", default=None, help="also write the stats JSON here once a second")
+    lv.add_argument("--show", nargs="+", default=None, metavar="PRESET",
+                    help="the presets /ferro/preset may switch to, all prepared at start so that a switch takes "
+                         "effect at the next frame (default: every *.toml beside the main preset)")
+    lv.add_argument("--audio-in", default=None, metavar="DEVICE|-",
+                    help="live sound drives the magnet of the preset's [inputs.audio] (its mapping; the file is not "
+                         "read): - reads raw signed 16-bit little-endian PCM from stdin (e.g. arecord -t raw, "
+                         "ffmpeg -f s16le -), DEVICE opens a PortAudio input by index or name (pip install "
+                         "ferro-art[audio-in]; python -m sounddevice lists them)")
+    lv.add_argument("--audio-rate", type=int, default=48000, metavar="HZ",
+                    help="sample rate of --audio-in (default: 48000)")
+    lv.add_argument("--audio-channels", type=int, default=1, metavar="N",
+                    help="channels of --audio-in, interleaved for stdin; mixed down to mono (default: 1)")
     lv.add_argument("--arch", choices=ARCH_CHOICES, default="auto")
     lv.set_defaults(func=cmd_live)
 
@@ -178,8 +190,11 @@ def main(argv=None) -> int:
         print("ferro-art: interrupted; output written so far is kept", file=sys.stderr)
         return 130
     except Exception as e:  # noqa: BLE001 - the last line of defence prints a message, not a traceback
+        from .engine.backend import BackendError
         from .engine.simulation import SimulationError
 
+        if isinstance(e, BackendError):
+            return _fail(str(e))
         if isinstance(e, SimulationError):
             return _fail(f"simulation stopped: {e}", 3)
         if isinstance(e, (OSError, ValueError)):

@@ -49,7 +49,7 @@ def live():
     proc = subprocess.Popen(
         [sys.executable, "-m", "ferro_art.cli", "live", str(ROOT / "presets" / "live.toml"),
          "--osc", f"127.0.0.1:{osc_port}", "--preview", f"127.0.0.1:{http_port}",
-         "--render-scale", "0.5", "--arch", "cpu"],
+         "--render-scale", "0.5", "--arch", "cpu", "--show", str(ROOT / "presets" / "live.toml")],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
     )
     try:
@@ -128,7 +128,7 @@ def test_no_osc_section_starts_no_server(tmp_path):
     code = (
         "import sys\n"
         "from ferro_art.run.live import LiveLoop\n"
-        f"loop = LiveLoop(r'{ROOT / 'presets' / 'test_small.toml'}', arch='cpu', frames=1)\n"
+        f"loop = LiveLoop(r'{ROOT / 'presets' / 'test_small.toml'}', arch='cpu', frames=1, show=[])\n"
         "loop.run(); loop.close()\n"
         "print('OSC', loop.osc, 'AUDIO', loop.audio, 'MODS', sorted(m for m in sys.modules if m.startswith('ferro_art.io.')))\n"
     )

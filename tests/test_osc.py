@@ -1,5 +1,7 @@
 """OSC server over real loopback UDP: python-osc as the client, raw malformed datagrams, a flood."""
 import math
+import os
+import signal
 import socket
 import struct
 import subprocess
@@ -11,6 +13,7 @@ from pythonosc.osc_bundle_builder import OscBundleBuilder
 from pythonosc.osc_message_builder import OscMessageBuilder
 from pythonosc.udp_client import SimpleUDPClient
 
+import ferro_art.io.osc as osc
 from ferro_art.controls import Controls, resolve_overrides
 from ferro_art.io.osc import MagnetRanges, OscServer, parse_packet, ranges_from_scene
 from ferro_art.scene.animation import magnet_states
@@ -239,9 +242,9 @@ def _wait_quiet(srv):
 
 
 def test_flood_in_bursts_that_fit_the_buffer_is_lossless(server):
-    """20,000 packets in bursts of 2,000 (a burst fits the receive buffer: ~9,000 small datagrams
-    measured), the next burst once the server has counted the last: nothing may be lost, whatever
-    the load on the machine."""
+    """20,000 packets in bursts of 2,000 (a burst fits the receive buffer: 10,082 small datagrams
+    with the rmem_max cap of 4 MB, 80,000 with SO_RCVBUFFORCE, measured), the next burst once the
+    server has counted the last: nothing may be lost, whatever the load on the machine."""
     srv, controls = server
     good, bad = msg("/ferro/magnet/1/strength", 0.75), msg("/ferro/magnet/1/strength", math.nan)
     t0 = time.perf_counter()
@@ -264,9 +267,12 @@ def test_unpaced_flood_from_another_process_survives(server):
     c = _wait_quiet(srv)
     got = c["received"]
     print(f"unpaced flood: {FLOOD} sent in {send_s:.3f} s ({FLOOD / send_s:.0f}/s), {got} received")
-    # the sender outruns any Python receiver and the kernel drops the excess; the buffer alone
-    # holds ~9,000 (45 %), so 25 % holds on a loaded machine. python-osc 1.10 kept 640 (3 %).
-    assert 0.25 * FLOOD <= got <= FLOOD
+    # the receiver process keeps the socket drained and the buffer holds 80,000 small datagrams
+    # (SO_RCVBUFFORCE) or 10,082 (capped at rmem_max 4 MB): measured 20,000 of 20,000. The old
+    # receive thread alone kept ~14,000; python-osc 1.10 kept 640 (3 %).
+    floor = 0.95 if srv.rcvbuf >= FLOOD * osc.TRUESIZE else 0.25
+    assert floor * FLOOD <= got <= FLOOD, c
+    assert c["kernel_drops"] is None or got + c["kernel_drops"] + c["receiver_drops"] == FLOOD, c
     assert c["accepted"] + c["rejected"] == c["received"]
     assert set(c["rejected_by_reason"]) <= {"non_finite"}
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
@@ -360,3 +366,175 @@ def test_controls_threadsafe_sequence_and_validation():
     assert controls.last_change()[0] == seq  # refused changes do not count
     controls.clear_magnet(0)
     assert 0 not in controls.snapshot() and controls.last_change()[0] == seq + 1
+
+
+# ---------------------------------------------------------------------------------------
+# Bursts while the main thread holds the GIL (as Taichi 1.7 does during every CPU kernel)
+# ---------------------------------------------------------------------------------------
+BURST = 20_000
+TRUESIZE = osc.TRUESIZE  # bytes of receive buffer one small datagram takes on Linux (measured)
+_BURST_CLIENT = r"""
+import socket, struct, sys, time
+port, count = int(sys.argv[1]), int(sys.argv[2])
+head = b"/ferro/magnet/0/strength\x00\x00\x00\x00,f\x00\x00"
+dgrams = [head + struct.pack(">f", (k + 1) / count) for k in range(count)]
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+print("ready", flush=True)
+sys.stdin.readline()
+t0 = time.monotonic()
+for d in dgrams:
+    s.sendto(d, ("127.0.0.1", port))
+print(t0, time.monotonic(), flush=True)
+"""
+_gil_rate = []
+
+
+def _hold_gil(seconds):
+    """One C call that keeps the GIL for ``seconds`` (sum over a range: no eval-loop break), as a
+    Taichi CPU kernel launch does (measured: a 1.5 s kernel stalled a 1 ms ticker thread 1.34 s)."""
+    if not _gil_rate:
+        t = time.perf_counter()
+        sum(range(1_000_000))
+        _gil_rate.append(1_000_000 / (time.perf_counter() - t))
+    sum(range(int(seconds * _gil_rate[0])))
+
+
+def _burst_while_stalled(port, count=BURST, kernel_ms=50, timeout=10.0):
+    """A client process sends ``count`` increasing values (the last one is 1.0) as fast as it can
+    while this thread runs a 'frame loop' of ``kernel_ms`` GIL-holding calls; the loop runs from
+    before the first datagram until 0.3 s after the last. Returns the client's send seconds."""
+    client = subprocess.Popen([sys.executable, "-c", _BURST_CLIENT, str(port), str(count)],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert client.stdout.readline().strip() == "ready"
+        t_stall = time.monotonic()  # before "go": the client may run before this thread does
+        client.stdin.write("go\n")
+        client.stdin.flush()
+        while client.poll() is None and time.monotonic() - t_stall < timeout:
+            _hold_gil(kernel_ms / 1e3)
+        t_done = time.monotonic()
+        while time.monotonic() - t_done < 0.3:
+            _hold_gil(kernel_ms / 1e3)
+        t_end = time.monotonic()
+        t0, t1 = (float(x) for x in client.communicate(timeout=5)[0].split())
+    finally:
+        if client.poll() is None:
+            client.kill()
+            client.wait()
+    assert t_stall <= t0 and t1 <= t_end  # the whole burst arrived while the loop was stalling
+    return t1 - t0
+
+
+@pytest.mark.parametrize("receiver", ["process", "thread"])
+def test_unpaced_burst_while_the_gil_is_held_ends_at_its_last_value(receiver):
+    controls = Controls()
+    srv = OscServer(controls, RANGES, port=0, receiver=receiver).start()
+    try:
+        assert srv.receiver == receiver
+        if srv.rcvbuf < BURST * TRUESIZE:
+            # the receive thread relies on the buffer; the process does not, but on a 2-core CPU it
+            # gets only its share of the cores (measured: 84 % of a burst kept with 8 MB once)
+            pytest.skip(f"receive buffer {srv.rcvbuf} B can not hold {BURST} datagrams: SO_RCVBUFFORCE "
+                        f"not permitted; raise net.core.rmem_max to >= {BURST * TRUESIZE // 2}")
+        send_s = _burst_while_stalled(srv.port)
+        c = _wait_quiet(srv)
+        rcvbuf = srv.rcvbuf
+    finally:
+        srv.stop()
+    got = c["received"]
+    print(f"{receiver}: burst of {BURST} in {send_s:.3f} s ({BURST / send_s:,.0f}/s) during 50 ms GIL holds: "
+          f"{got} received, kernel drops {c['kernel_drops']}, receiver drops {c['receiver_drops']}, "
+          f"rcvbuf {c['rcvbuf_bytes']}")
+    assert got >= 0.95 * BURST and c["accepted"] == got, c
+    assert controls.snapshot()[0]["strength"] == 10.0, (controls.snapshot(), c)  # u = 1.0 of [0, 10]
+    assert {"kernel_drops", "rx_queue_bytes", "rcvbuf_bytes", "receiver", "receiver_drops"} <= set(c)
+    assert c["rcvbuf_bytes"] == rcvbuf and c["receiver"] == receiver
+    if os.path.exists("/proc/net/udp"):
+        assert isinstance(c["kernel_drops"], int) and got + c["kernel_drops"] + c["receiver_drops"] == BURST, c
+
+
+def test_overloaded_receiver_drops_the_oldest_and_keeps_the_last(monkeypatch):
+    """A receiver process whose pipe and queue hold ~100 messages each, while this process holds
+    the GIL: most of the burst is dropped, but the oldest, so the final value still arrives."""
+    if os.name != "posix":
+        pytest.skip("receiver process: POSIX only")
+    monkeypatch.setattr(osc, "PIPE_BYTES", 4096)
+    monkeypatch.setattr(osc, "QUEUE_BYTES", 4000)
+    controls = Controls()
+    srv = OscServer(controls, RANGES, port=0, receiver="process").start()
+    try:
+        _burst_while_stalled(srv.port, count=BURST)
+        c = _wait_quiet(srv)
+    finally:
+        srv.stop()
+    print(f"overloaded receiver: {c['received']} received, {c['receiver_drops']} oldest dropped, "
+          f"kernel drops {c['kernel_drops']}")
+    assert c["receiver_drops"] > 0 and c["received"] < BURST, c
+    assert controls.snapshot()[0]["strength"] == 10.0, (controls.snapshot(), c)
+    if c["kernel_drops"] is not None:
+        assert c["received"] + c["receiver_drops"] + c["kernel_drops"] == BURST, c
+
+
+def test_receiver_process_dies_then_the_thread_takes_over(server):
+    srv, controls = server
+    if srv.receiver != "process":
+        pytest.skip("no receiver process on this OS")
+    client = SimpleUDPClient("127.0.0.1", srv.port)
+    client.send_message("/ferro/magnet/0/strength", 0.1)
+    assert wait_for(lambda: srv.counters()["accepted"] == 1)
+    os.kill(srv._proc.pid, signal.SIGKILL)
+    assert wait_for(lambda: srv.receiver == "thread")
+    client.send_message("/ferro/magnet/0/strength", 0.2)
+    assert wait_for(lambda: srv.counters()["accepted"] == 2)
+    assert controls.snapshot()[0]["strength"] == pytest.approx(2.0)
+
+
+def test_receiver_process_ends_with_its_server_and_with_a_killed_parent():
+    # stop(): the child exits
+    srv = OscServer(Controls(), RANGES, port=0).start()
+    proc = srv._proc
+    srv.stop()
+    if proc is not None:
+        assert proc.poll() is not None
+    if os.name != "posix":
+        return
+    # the parent killed (SIGKILL, no stop()): the child sees its control pipe close and exits
+    code = ("import os, signal, time\n"
+            "from ferro_art.controls import Controls\n"
+            "from ferro_art.io.osc import MagnetRanges, OscServer\n"
+            "s = OscServer(Controls(), [MagnetRanges(0, 1, (0, 0, 0), (1, 1, 1))], port=0).start()\n"
+            "print(s._proc.pid, flush=True)\n"
+            "time.sleep(0.2)\n"
+            "os.kill(os.getpid(), signal.SIGKILL)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=20)
+    pid = int(out.stdout.split()[0])
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 5.0:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.02)
+    else:
+        os.kill(pid, signal.SIGKILL)
+        pytest.fail(f"receiver process {pid} outlived its killed parent")
+
+
+def test_rcvbuf_without_the_privilege_is_capped_by_rmem_max_and_says_how_to_raise_it(monkeypatch, caplog):
+    """SO_RCVBUF (what a user without CAP_NET_ADMIN gets) is capped at net.core.rmem_max, then doubled."""
+    try:
+        rmem_max = int(open("/proc/sys/net/core/rmem_max").read())
+    except OSError:
+        pytest.skip("no /proc/sys/net/core/rmem_max")
+    monkeypatch.setattr(osc, "RCVBUF_FORCE", False)
+    monkeypatch.setattr(osc, "_rcvbuf_warned", False)
+    want = 4 * rmem_max
+    with caplog.at_level("WARNING", logger="ferro_art.io.osc"):
+        srv = OscServer(Controls(), RANGES, port=0, receiver="thread", rcvbuf=want).start()
+        try:
+            granted = srv.rcvbuf
+            assert srv.counters()["rcvbuf_bytes"] == granted
+        finally:
+            srv.stop()
+    assert granted == 2 * rmem_max
+    assert "net.core.rmem_max" in caplog.text and f"sysctl -w net.core.rmem_max={want}" in caplog.text

@@ -17,6 +17,10 @@ _ARCH: str | None = None
 ARCHES = ("auto", "cuda", "cpu")
 
 
+class BackendError(RuntimeError):
+    """The arch asked for can not be had: no CUDA device, or Taichi already runs on another arch."""
+
+
 def init(arch: str = "auto", *, debug: bool = False) -> str:
     """Initialise Taichi once and return the arch in use ("cuda" or "cpu").
 
@@ -31,8 +35,15 @@ def _init(arch, debug):
     if arch not in ARCHES:
         raise ValueError(f"arch must be one of {ARCHES}, got {arch!r}")
     if _ARCH is not None:
+        if arch != "auto" and arch != _ARCH:
+            # Taichi runs one arch per process; silently staying on it would hand a CUDA request the CPU
+            raise BackendError(f"arch {arch!r} requested, but Taichi already runs on {_ARCH!r} in this process "
+                               "(ti.init happens once: ask for the arch before the first Simulation)")
         return _ARCH
-    if arch == "auto" and ctypes.util.find_library("cuda") is None:
+    if ctypes.util.find_library("cuda") is None:
+        if arch == "cuda":
+            raise BackendError("arch 'cuda' requested, but no CUDA driver (libcuda) is installed on this machine; "
+                               "use --arch cpu or auto")
         arch = "cpu"  # no driver: skip the CUDA probe and its warnings
     if arch == "cpu":
         ti.init(arch=ti.cpu, default_fp=ti.f32, random_seed=0, debug=debug)
@@ -41,13 +52,13 @@ def _init(arch, debug):
         try:
             ti.init(arch=ti.cuda, default_fp=ti.f32, random_seed=0, debug=debug)
             _ARCH = "cuda" if ti.lang.impl.current_cfg().arch == ti.cuda else "cpu"
-        except Exception:
+        except Exception as e:
             if arch == "cuda":
-                raise
+                raise BackendError(f"arch 'cuda' requested, but Taichi could not start CUDA: {e}") from None
             ti.init(arch=ti.cpu, default_fp=ti.f32, random_seed=0, debug=debug)
             _ARCH = "cpu"
         if arch == "cuda" and _ARCH != "cuda":
-            raise RuntimeError("arch 'cuda' requested but no CUDA device is available")
+            raise BackendError("arch 'cuda' requested, but Taichi found no usable CUDA device (it fell back to the CPU)")
     return _ARCH
 
 

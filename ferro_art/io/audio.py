@@ -4,6 +4,11 @@ Decoding: WAV (integer PCM) with the stdlib ``wave`` module; anything else (and 
 extensible WAV, which ``wave`` refuses) through the ffmpeg binary of imageio-ffmpeg, decoded
 to mono float32 PCM on a pipe. Channels are averaged to mono.
 
+The building blocks below (:func:`mix_to_mono`, :func:`spectrum_setup`, :func:`spectral_features`,
+:func:`reference_level`, :func:`scale_feature`, :func:`follower_coefficients`,
+:class:`AudioMapping`) are shared with the live, incremental version in
+:mod:`ferro_art.io.audio_in`, so that both compute the same numbers.
+
 Features (:func:`audio_features`), all causal and frame-exact: frame ``k`` sees the samples
 before ``n_k = round(k * rate / fps)``, i.e. the audio up to time ``k / fps``; frame 0 sees
 nothing and reads 0.
@@ -32,6 +37,7 @@ import re
 import subprocess
 import time
 import wave
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -69,7 +75,7 @@ def _decode_wav(p: Path):
     if width == 1:  # unsigned 8 bit
         x = (np.frombuffer(raw, np.uint8).astype(np.float32) - 128.0) / 128.0
     elif width == 2:
-        x = np.frombuffer(raw, "<i2").astype(np.float32) / 32768.0
+        x = s16le_to_float(raw)
     elif width == 3:  # 24 bit: widen to int32 by putting the 3 bytes in the top
         b = np.frombuffer(raw, np.uint8).reshape(-1, 3)
         i32 = (b[:, 0].astype(np.int32) << 8) | (b[:, 1].astype(np.int32) << 16) | (b[:, 2].astype(np.int32) << 24)
@@ -78,10 +84,23 @@ def _decode_wav(p: Path):
         x = (np.frombuffer(raw, "<i4").astype(np.float64) / 2.0**31).astype(np.float32)
     else:
         raise wave.Error(f"unsupported sample width {width}")
-    x = x[: (len(x) // ch) * ch].reshape(-1, ch).mean(axis=1, dtype=np.float32)
+    x = mix_to_mono(x, ch)
     if len(x) == 0:
         raise AudioError(f"audio file {str(p)!r} holds no samples")
     return np.ascontiguousarray(x, np.float32), int(rate)
+
+
+def mix_to_mono(x: np.ndarray, channels: int) -> np.ndarray:
+    """Interleaved float32 samples of ``channels`` channels -> their mean (a partial last frame is dropped)."""
+    x = np.asarray(x, np.float32)
+    if channels == 1:
+        return x
+    return x[: (len(x) // channels) * channels].reshape(-1, channels).mean(axis=1, dtype=np.float32)
+
+
+def s16le_to_float(raw) -> np.ndarray:
+    """Signed 16-bit little-endian PCM bytes -> float32 in -1..1 (x / 32768, as for a 16-bit WAV)."""
+    return np.frombuffer(raw, "<i2").astype(np.float32) / 32768.0
 
 
 def _decode_ffmpeg(p: Path):
@@ -116,11 +135,17 @@ def n_frames_for(n_samples: int, rate: int, fps: float) -> int:
     return int(math.floor(n_samples / rate * fps + 1e-9)) + 1
 
 
-def follower(x: np.ndarray, fps: float, attack: float, release: float) -> np.ndarray:
-    """One-pole attack/release envelope follower per frame (see the module docstring)."""
+def follower_coefficients(fps: float, attack: float, release: float) -> tuple[float, float]:
+    """``(a_attack, a_release)`` of the one-pole follower, ``a = 1 - exp(-dt / tau)`` (1 for tau 0)."""
     dt = 1.0 / fps
     a_att = 1.0 - math.exp(-dt / attack) if attack > 0 else 1.0
     a_rel = 1.0 - math.exp(-dt / release) if release > 0 else 1.0
+    return a_att, a_rel
+
+
+def follower(x: np.ndarray, fps: float, attack: float, release: float) -> np.ndarray:
+    """One-pole attack/release envelope follower per frame (see the module docstring)."""
+    a_att, a_rel = follower_coefficients(fps, attack, release)
     y = np.empty(len(x), np.float64)
     s = 0.0
     for k, v in enumerate(np.asarray(x, np.float64)):
@@ -129,18 +154,56 @@ def follower(x: np.ndarray, fps: float, attack: float, release: float) -> np.nda
     return y
 
 
-def normalise(raw: np.ndarray, gain: float = 1.0, threshold: float = 0.0) -> np.ndarray:
-    """raw / (99th percentile, or max for sparse tracks) * gain, clipped to 0..1, below threshold -> 0."""
+def reference_level(raw: np.ndarray) -> float:
+    """The level that reads 1 before gain: the 99th percentile of ``raw``, or its maximum when
+    that percentile is below a tenth of it (a mostly silent track); 0 when ``raw`` is all 0."""
     raw = np.asarray(raw, np.float64)
     top = float(raw.max()) if raw.size else 0.0
     if top <= 0.0:
-        return np.zeros_like(raw)
+        return 0.0
     ref = float(np.percentile(raw, 99.0))
     if ref < 0.1 * top:
         ref = top
+    return ref
+
+
+def scale_feature(raw, ref: float, gain: float = 1.0, threshold: float = 0.0) -> np.ndarray:
+    """raw / ref * gain, clipped to 0..1, below threshold -> 0 (all 0 when ref <= 0)."""
+    raw = np.asarray(raw, np.float64)
+    if not ref > 0.0:
+        return np.zeros_like(raw)
     v = np.clip(raw / ref * gain, 0.0, 1.0)
     v[v < threshold] = 0.0
     return v
+
+
+def normalise(raw: np.ndarray, gain: float = 1.0, threshold: float = 0.0) -> np.ndarray:
+    """raw / (99th percentile, or max for sparse tracks) * gain, clipped to 0..1, below threshold -> 0."""
+    return scale_feature(raw, reference_level(raw), gain, threshold)
+
+
+def spectrum_setup(rate: int, fps: float):
+    """``(W, window, masks)``: the FFT size (the power of two >= one frame period, at least 64),
+    its float32 Hann window and the rfft-bin masks of :data:`BANDS` (capped at Nyquist)."""
+    W = 1 << max(6, int(math.ceil(math.log2(max(rate / fps, 1.0)))))
+    win = np.hanning(W).astype(np.float32)
+    freqs = np.fft.rfftfreq(W, 1.0 / rate)
+    masks = {b: (freqs >= lo) & (freqs < min(hi, rate / 2)) for b, (lo, hi) in BANDS.items()}
+    return W, win, masks
+
+
+def spectral_features(frames: np.ndarray, win: np.ndarray, masks: dict, last: np.ndarray):
+    """Band amplitudes and positive spectral flux of consecutive analysis windows.
+
+    ``frames``: (F, W) float32, the last W samples of each frame, oldest first; ``last``: the
+    float32 magnitude spectrum of the frame before the first (zeros at the start).
+    Returns ``(bands, flux, last)``: name -> (F,) float64, (F,) float64, the new ``last``.
+    """
+    mag = np.abs(np.fft.rfft(frames * win, axis=1)).astype(np.float32)
+    bands = {b: np.sqrt((mag[:, m].astype(np.float64) ** 2).sum(axis=1)) for b, m in masks.items()}
+    d = np.diff(np.vstack((last[None, :], mag)), axis=0)
+    flux = np.maximum(d, 0.0).sum(axis=1).astype(np.float64)
+    return bands, flux, mag[-1]
 
 
 def raw_features(samples: np.ndarray, rate: int, fps: float) -> dict[str, np.ndarray]:
@@ -155,23 +218,17 @@ def raw_features(samples: np.ndarray, rate: int, fps: float) -> dict[str, np.nda
     ok = cnt > 0
     rms[ok] = np.sqrt(np.maximum(c[n[ok]] - c[prev[ok]], 0.0) / cnt[ok])
 
-    W = 1 << max(6, int(math.ceil(math.log2(max(rate / fps, 1.0)))))
-    win = np.hanning(W).astype(np.float32)
-    freqs = np.fft.rfftfreq(W, 1.0 / rate)
-    masks = {b: (freqs >= lo) & (freqs < min(hi, rate / 2)) for b, (lo, hi) in BANDS.items()}
+    W, win, masks = spectrum_setup(rate, fps)
     padded = np.concatenate((np.zeros(W, np.float32), x))  # frame k's window: padded[n_k : n_k + W]
     bands = {b: np.zeros(K) for b in BANDS}
     flux = np.zeros(K)
     last = np.zeros(W // 2 + 1, np.float32)
     for k0 in range(0, K, 512):  # chunks keep the frame matrix small
         ks = np.arange(k0, min(K, k0 + 512))
-        frames = padded[n[ks][:, None] + np.arange(W)[None, :]] * win
-        mag = np.abs(np.fft.rfft(frames, axis=1)).astype(np.float32)
-        for b, m in masks.items():
-            bands[b][ks] = np.sqrt((mag[:, m].astype(np.float64) ** 2).sum(axis=1))
-        d = np.diff(np.vstack((last[None, :], mag)), axis=0)
-        flux[ks] = np.maximum(d, 0.0).sum(axis=1)
-        last = mag[-1]
+        frames = padded[n[ks][:, None] + np.arange(W)[None, :]]
+        b_ks, flux[ks], last = spectral_features(frames, win, masks, last)
+        for b, v in b_ks.items():
+            bands[b][ks] = v
     return {"rms": rms, **bands, "onset": flux}
 
 
@@ -208,28 +265,61 @@ def _cfg_get(cfg, key):
     return v
 
 
+@dataclass(frozen=True)
+class AudioMapping:
+    """Every key of [inputs.audio] but ``file``: which feature, how it is shaped, where it goes.
+
+    ``cfg`` may be a dict, a loaded-preset record or ``None``; absent keys take the schema defaults.
+    """
+
+    feature: str = "envelope"
+    magnet: int = 0
+    target: str = "strength"
+    lo: float = 0.0
+    hi: float = 1.0
+    attack: float = 0.01
+    release: float = 0.2
+    gain: float = 1.0
+    threshold: float = 0.0
+
+    @classmethod
+    def from_cfg(cls, cfg) -> "AudioMapping":
+        feature = _cfg_get(cfg, "feature")
+        if feature not in FEATURES:
+            raise AudioError(f"inputs.audio.feature {feature!r} is not one of {', '.join(FEATURES)}")
+        magnet = int(_cfg_get(cfg, "magnet"))
+        target = _cfg_get(cfg, "target")
+        if target not in ("strength", "height"):
+            raise AudioError(f"inputs.audio.target {target!r} is not 'strength' or 'height'")
+        return cls(feature=feature, magnet=magnet, target=target,
+                   lo=float(_cfg_get(cfg, "min")), hi=float(_cfg_get(cfg, "max")),
+                   attack=float(_cfg_get(cfg, "attack")), release=float(_cfg_get(cfg, "release")),
+                   gain=float(_cfg_get(cfg, "gain")), threshold=float(_cfg_get(cfg, "threshold")))
+
+    @property
+    def override_key(self) -> str:
+        return "strength" if self.target == "strength" else "position_z"
+
+    def value(self, f: float) -> float:
+        """min + f * (max - min) for a 0..1 feature value f."""
+        return self.lo + f * (self.hi - self.lo)
+
+
 class AudioDriver:
     """A magnet driven by one feature of a track; ``audio_cfg`` has the keys of [inputs.audio]."""
 
     def __init__(self, audio_cfg, fps: float):
-        self.file = str(_cfg_get(audio_cfg, "file"))
-        self.feature = _cfg_get(audio_cfg, "feature")
-        if self.feature not in FEATURES:
-            raise AudioError(f"inputs.audio.feature {self.feature!r} is not one of {', '.join(FEATURES)}")
-        self.magnet = int(_cfg_get(audio_cfg, "magnet"))
-        self.target = _cfg_get(audio_cfg, "target")
-        if self.target not in ("strength", "height"):
-            raise AudioError(f"inputs.audio.target {self.target!r} is not 'strength' or 'height'")
-        self.lo = float(_cfg_get(audio_cfg, "min"))
-        self.hi = float(_cfg_get(audio_cfg, "max"))
+        f = _cfg_get(audio_cfg, "file")
+        if not f:
+            raise AudioError("inputs.audio.file is required to play a track (or run `ferro-art live ... --audio-in -|DEVICE`)")
+        self.file = str(f)
+        self.mapping = m = AudioMapping.from_cfg(audio_cfg)
+        self.feature, self.magnet, self.target, self.lo, self.hi = m.feature, m.magnet, m.target, m.lo, m.hi
         self.fps = float(fps)
         samples, self.rate = decode_audio(self.file)
         self.duration = len(samples) / self.rate
-        feats = audio_features(samples, self.rate, self.fps,
-                               attack=float(_cfg_get(audio_cfg, "attack")),
-                               release=float(_cfg_get(audio_cfg, "release")),
-                               gain=float(_cfg_get(audio_cfg, "gain")),
-                               threshold=float(_cfg_get(audio_cfg, "threshold")))
+        feats = audio_features(samples, self.rate, self.fps, attack=m.attack, release=m.release,
+                               gain=m.gain, threshold=m.threshold)
         self.values = feats[self.feature]  # 0..1 per frame
         self._t0: float | None = None
 

@@ -23,13 +23,47 @@ and ignored: everything is applied on arrival (a live instrument must not sleep)
 
 Counting is per datagram: ``received == accepted + rejected``; a bundle is accepted only if
 every message in it is; its valid messages are applied even when a sibling is rejected.
+
+Bursts (measured on the 2-core CPU, `presets/default.toml` playing live at 3-5 fps, an unpaced
+burst of 20,000 36-byte messages at 135,000-350,000 packets/s from another process, see
+benchmarks/bench_osc_burst.py): the old server (a receive thread, SO_RCVBUF 8 MB = 2 x rmem_max
+4 MB) took 50-67 % (10,082-13,328), and every lost packet was a kernel drop (`drops` of
+/proc/net/udp: received + drops == 20,000 exactly), always the tail of the burst, so the final
+fader value was lost (0 of 6 bursts ended at it). Why: Taichi 1.7 keeps the GIL while a CPU
+kernel runs (during a 1.5 s kernel a 1 ms ticker thread stalled 1.34 s), the loop's kernels run
+tens of ms each, so the receive thread hardly ran during the burst: the 8 MB buffer holds
+10,082 small datagrams (832 bytes of buffer each, the skb's true size, not 36) and the kernel
+drops the rest. What fixes it:
+
+1. a receive buffer that holds a whole burst: SO_RCVBUFFORCE (root / CAP_NET_ADMIN; not capped
+   by net.core.rmem_max) with :data:`RCVBUF` = 32 MB, which Linux doubles to 64 MB: 80,000 small
+   datagrams. With it alone (receive thread): 20,000 of 20,000 in 3 of 3 bursts, last value
+   applied; but a 100,000 burst lost its tail (85-92 % kept). Without the privilege SO_RCVBUF is
+   capped at rmem_max (a warning says so); raise it with ``sysctl -w net.core.rmem_max=33554432``
+   (persist it in /etc/sysctl.d/).
+2. a receiver *process* (:data:`RECEIVER`, POSIX): a small stdlib-only child that shares the
+   bound socket, keeps it drained whatever this process's GIL does, and forwards datagrams in
+   order through a pipe (1 MB) to the thread here, which parses and applies them exactly as
+   before. Alone (8 MB buffer, as without root) it kept 20,000, 20,000 and 16,792 (84 %: the
+   child gets only its share of 2 cores); with the 64 MB buffer it kept 100,000 of 100,000 in
+   2 of 2 bursts and every 20,000 burst. If this process can not keep up, the child queues (up
+   to :data:`QUEUE_BYTES`) and then drops the *oldest* queued datagrams (``receiver_drops``), so
+   the newest (a fader's final value) survive; the kernel would drop the newest. If the child
+   can not start or dies, the thread receives from the socket itself (``receiver == "thread"``).
+
+:meth:`OscServer.counters` reports ``kernel_drops`` (the socket's ``drops`` in /proc/net/udp or
+udp6; None where there is no /proc), ``rcvbuf_bytes``, ``rx_queue_bytes``, ``receiver`` and
+``receiver_drops``.
 """
 from __future__ import annotations
 
 import logging
 import math
+import os
 import socket
 import struct
+import subprocess
+import sys
 import threading
 from dataclasses import dataclass
 from typing import Sequence
@@ -40,7 +74,21 @@ log = logging.getLogger(__name__)
 
 MAX_PACKET = 16384  # bytes; a control surface sends < 1500 (one MTU). Bigger ones are refused.
 MAX_DEPTH = 8  # nesting of bundles
-RCVBUF = 8 * 1024 * 1024  # requested; Linux caps it at net.core.rmem_max (then doubles it)
+# Receive buffer requested. Linux doubles it for its bookkeeping and charges each datagram its
+# true size (TRUESIZE: 832 bytes for a 36-byte message, measured), so 32 MB -> 64 MB -> 80,000 small
+# datagrams: 4 x an unpaced 20,000 burst. SO_RCVBUFFORCE where permitted (root/CAP_NET_ADMIN),
+# else SO_RCVBUF, which the kernel caps at net.core.rmem_max (4 MB here -> 10,082 datagrams).
+RCVBUF = 32 * 1024 * 1024
+RCVBUF_FORCE = True  # try SO_RCVBUFFORCE first
+# "auto": a receiver process where the OS has one (POSIX), else the receive thread; "process",
+# "thread" force one. Read at OscServer.start() (tests and benchmarks may change it).
+RECEIVER = "auto"
+QUEUE_BYTES = 64 * 1024 * 1024  # the receiver process's queue while this process is busy (~1.5 M small messages)
+PIPE_BYTES = 1024 * 1024  # pipe from the receiver process (Linux default pipe-max-size; 25,000 small messages)
+_SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33 if sys.platform.startswith("linux") else None)
+_DROPS_FLAG = 0x80000000  # a pipe record "the receiver dropped N datagrams" (N in the low 31 bits)
+TRUESIZE = 832  # bytes of receive buffer a small (36-byte) datagram takes on Linux, measured
+_rcvbuf_warned = False
 PRESET_NAME_MAX = 256
 
 REASONS = (
@@ -244,23 +292,147 @@ def _switch(args) -> bool | None:
 
 
 # ---------------------------------------------------------------------------------------
+# Receiver process, socket buffer, kernel drop counter
+# ---------------------------------------------------------------------------------------
+# Run as `python -I -S -c _RECEIVER_CODE SOCK_FD PIPE_FD CTL_FD QUEUE_BYTES`: stdlib only, so it
+# starts in ~20 ms and holds no GIL this process needs. It drains the shared socket (MSG_DONTWAIT:
+# the socket's own blocking flag, shared with the parent, is left alone) and writes records
+# `<u32 length><datagram>` to the pipe, non-blocking, so a full pipe never stops it receiving.
+# Over QUEUE_BYTES it drops the oldest queued datagrams and reports how many in a record
+# `<u32 _DROPS_FLAG | n>`. It exits when the control pipe closes (stop(), or the parent died) or
+# the data pipe breaks. SIGINT is ignored: Ctrl-C goes to the parent, which stops it.
+_RECEIVER_CODE = r"""# ferro-art OSC receiver (ferro_art/io/osc.py)
+import collections, os, select, signal, socket, struct, sys
+signal.signal(signal.SIGINT, signal.SIG_IGN)
+sfd, wfd, cfd, cap = (int(a) for a in sys.argv[1:5])
+sock = socket.socket(fileno=sfd)
+os.set_blocking(wfd, False)
+pack, DONT = struct.Struct("<I").pack, socket.MSG_DONTWAIT
+q, qbytes, head, dropped, reported = collections.deque(), 0, b"", 0, 0
+poll, watching_w = select.poll(), False  # poll, not select: fds may be >= FD_SETSIZE
+poll.register(sfd, select.POLLIN)
+poll.register(cfd, select.POLLIN)
+while True:
+    pending = bool(head or q or dropped != reported)
+    if pending and not watching_w:
+        poll.register(wfd, select.POLLOUT)
+    elif watching_w and not pending:
+        poll.unregister(wfd)
+    watching_w = pending
+    ev = dict(poll.poll())
+    if cfd in ev:
+        break
+    if sfd in ev:
+        for _ in range(8192):
+            try:
+                d = sock.recv(65536, DONT)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                break
+            f = pack(len(d)) + d
+            q.append(f)
+            qbytes += len(f)
+            while qbytes > cap and len(q) > 1:
+                qbytes -= len(q.popleft())
+                dropped += 1
+    if head or q or dropped != reported:
+        if not head:
+            if dropped != reported:
+                n = min(dropped - reported, 0x7FFFFFFF)
+                head, reported = pack(0x80000000 | n), reported + n
+            parts, n = [head], 0
+            while q and n < 262144:
+                f = q.popleft()
+                qbytes -= len(f)
+                n += len(f)
+                parts.append(f)
+            head = b"".join(parts)
+        try:
+            k = os.write(wfd, head)
+        except (BlockingIOError, InterruptedError):
+            k = 0
+        except OSError:
+            break
+        head = head[k:]
+"""
+
+
+def _set_rcvbuf(sock: socket.socket, want: int, force: bool) -> int:
+    """Ask for a ``want``-byte receive buffer; returns what the kernel granted (getsockopt)."""
+    want = max(4096, min(int(want), 1 << 30))  # a C int; the kernel doubles it
+    if force and _SO_RCVBUFFORCE is not None:
+        try:  # not capped by net.core.rmem_max; needs root or CAP_NET_ADMIN
+            sock.setsockopt(socket.SOL_SOCKET, _SO_RCVBUFFORCE, want)
+            return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        except OSError:
+            pass  # EPERM: fall back to SO_RCVBUF
+    size = want
+    while size >= 65536:  # Linux caps silently; macOS/BSD refuse above kern.ipc.maxsockbuf
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
+            break
+        except OSError:
+            size //= 2
+    granted = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    global _rcvbuf_warned
+    if granted < want and not _rcvbuf_warned:  # once per process
+        _rcvbuf_warned = True
+        try:
+            cap = f"net.core.rmem_max = {int(open('/proc/sys/net/core/rmem_max').read())} caps it"
+        except (OSError, ValueError):
+            cap = "the OS caps it"
+        log.warning(
+            "OSC receive buffer %d bytes (asked %d; %s, and SO_RCVBUFFORCE needs root or CAP_NET_ADMIN): a burst "
+            "of more than ~%d messages may lose its tail while this process is busy. Raise it with "
+            "`sudo sysctl -w net.core.rmem_max=%d` (persist it in /etc/sysctl.d/).",
+            granted, want, cap, granted // TRUESIZE, want)
+    return granted
+
+
+def _udp_socket_stats(sock: socket.socket) -> tuple[int, int] | None:
+    """(rx_queue bytes, drops) of this socket from /proc/net/udp (udp6 for IPv6), found by the
+    socket's inode; None where there is no /proc or the socket is not listed."""
+    try:
+        inode = str(os.fstat(sock.fileno()).st_ino)
+        table = "/proc/net/udp6" if sock.family == socket.AF_INET6 else "/proc/net/udp"
+        with open(table) as f:
+            next(f, None)  # header
+            for line in f:
+                cols = line.split()
+                # sl local rem st tx_queue:rx_queue tr:tm retrnsmt uid timeout inode ref pointer drops
+                if len(cols) >= 13 and cols[9] == inode:
+                    return int(cols[4].partition(":")[2], 16), int(cols[12])
+    except (OSError, ValueError):
+        pass
+    return None
+
+
+# ---------------------------------------------------------------------------------------
 # Server
 # ---------------------------------------------------------------------------------------
 class OscServer:
     """Receives OSC on ``host:port`` (port 0: an ephemeral port, see :attr:`address`)."""
 
     def __init__(self, controls: Controls, ranges: Sequence[MagnetRanges], host: str = "127.0.0.1", port: int = 9000,
-                 status_host: str = "", status_port: int = 9001):
+                 status_host: str = "", status_port: int = 9001, receiver: str | None = None,
+                 rcvbuf: int | None = None):
         self.controls = controls
         self.ranges = list(ranges)
         self._host, self._port = host, int(port)
         self._status = (status_host, int(status_port)) if status_host else None
+        self._want_receiver = receiver  # None: the module's RECEIVER at start()
+        self._want_rcvbuf = rcvbuf  # None: the module's RCVBUF at start()
+        self.receiver = ""  # "process" or "thread" once started
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
+        self._proc: subprocess.Popen | None = None
+        self._pipe_r: int | None = None  # data from the receiver process
+        self._ctl_w: int | None = None  # closing it stops the receiver process
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._c = {"received": 0, "accepted": 0, "rejected": 0, "unknown_address": 0, "messages_applied": 0,
-                   "bytes": 0, "status_sent": 0, "status_errors": 0}
+                   "bytes": 0, "status_sent": 0, "status_errors": 0, "receiver_drops": 0}
         self._by_reason = {r: 0 for r in REASONS}
         self.last_reject: str = ""
 
@@ -268,13 +440,16 @@ class OscServer:
     def start(self) -> "OscServer":
         if self._thread is not None:
             return self
+        mode = self._want_receiver or RECEIVER
+        if mode not in ("auto", "process", "thread"):
+            raise ValueError(f"OSC receiver must be auto, process or thread, got {mode!r}")
         try:
             family, _, _, _, addr = socket.getaddrinfo(self._host, self._port, type=socket.SOCK_DGRAM)[0]
             sock = socket.socket(family, socket.SOCK_DGRAM)
         except OSError as e:
             raise OSError(f"OSC server can not bind {self._host}:{self._port}: {e.strerror or e}") from None
         try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
+            _set_rcvbuf(sock, int(RCVBUF if self._want_rcvbuf is None else self._want_rcvbuf), RCVBUF_FORCE)
         except OSError:  # pragma: no cover - some kernels refuse; the default still works
             pass
         try:
@@ -286,13 +461,45 @@ class OscServer:
         # slower under a flood). stop() wakes the thread with an empty datagram instead.
         self._sock = sock
         self._stop.clear()
+        self.receiver = "thread"
+        if mode != "thread" and os.name == "posix" and sys.executable:
+            try:
+                self._spawn_receiver()
+                self.receiver = "process"
+            except Exception as e:  # noqa: BLE001 - the thread alone still works
+                log.warning("OSC receiver process not started (%r); receiving in a thread", e)
         self._thread = threading.Thread(target=self._run, name="osc-server", daemon=True)
         self._thread.start()
-        log.info("OSC server on %s:%d", *self.address)
+        log.info("OSC server on %s:%d (%s receiver, %d-byte buffer)", *self.address, self.receiver, self.rcvbuf)
         return self
+
+    def _spawn_receiver(self) -> None:
+        r, w = os.pipe()
+        cr, cw = os.pipe()
+        try:
+            import fcntl
+
+            try:  # Linux; elsewhere (or above /proc/sys/fs/pipe-max-size) the default pipe works too
+                fcntl.fcntl(w, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+            except (AttributeError, OSError):
+                pass
+            fd = self._sock.fileno()
+            self._proc = subprocess.Popen(
+                [sys.executable, "-I", "-S", "-c", _RECEIVER_CODE, str(fd), str(w), str(cr), str(int(QUEUE_BYTES))],
+                pass_fds=(fd, w, cr), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+        except BaseException:
+            for x in (r, w, cr, cw):
+                os.close(x)
+            raise
+        os.close(w)  # the child's now: EOF here when it exits
+        os.close(cr)
+        self._pipe_r, self._ctl_w = r, cw
 
     def stop(self) -> None:
         self._stop.set()
+        if self._ctl_w is not None:  # the receiver process exits, the pipe ends, the thread wakes
+            os.close(self._ctl_w)
+            self._ctl_w = None
         if self._thread is not None:
             try:  # wake the blocking recv with an empty datagram to our own port
                 host, port = self.address
@@ -303,6 +510,16 @@ class OscServer:
                 pass
             self._thread.join(timeout=2.0)
             self._thread = None
+        if self._proc is not None:
+            try:
+                self._proc.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:  # pragma: no cover - it exits on the closed pipe
+                self._proc.kill()
+                self._proc.wait()
+            self._proc = None
+        if self._pipe_r is not None:
+            os.close(self._pipe_r)
+            self._pipe_r = None
         if self._sock is not None:
             self._sock.close()
             self._sock = None
@@ -330,15 +547,67 @@ class OscServer:
         return self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) if self._sock else 0
 
     def counters(self) -> dict:
-        """received, accepted, rejected, rejected_by_reason, unknown_address, messages_applied, ..."""
+        """received, accepted, rejected, rejected_by_reason, unknown_address, messages_applied, ...
+
+        and, for bursts: ``kernel_drops`` (datagrams the kernel dropped because the socket buffer
+        was full: the ``drops`` column of /proc/net/udp or udp6 for this socket; None without
+        /proc), ``rx_queue_bytes`` (queued in the socket now; None likewise), ``rcvbuf_bytes``
+        (the buffer granted), ``receiver`` ("process" or "thread") and ``receiver_drops`` (oldest
+        datagrams the receiver process dropped while this process could not keep up)."""
+        udp = _udp_socket_stats(self._sock) if self._sock is not None else None
         with self._lock:
             d = dict(self._c)
             d["rejected_by_reason"] = {r: n for r, n in self._by_reason.items() if n}
-            return d
+        d["kernel_drops"] = None if udp is None else udp[1]
+        d["rx_queue_bytes"] = None if udp is None else udp[0]
+        d["rcvbuf_bytes"] = self.rcvbuf
+        d["receiver"] = self.receiver
+        return d
 
     # -- receive path -------------------------------------------------------------------
     def _run(self):
+        if self._pipe_r is not None:
+            self._run_pipe(self._pipe_r)
+            if self._stop.is_set():
+                return
+            code = self._proc.poll() if self._proc is not None else None
+            log.warning("OSC receiver process ended (exit %s); receiving in a thread", code)
+            self.receiver = "thread"
+        self._run_socket()
+
+    def _run_pipe(self, fd: int) -> None:
+        """Records from the receiver process -> handle_datagram, in order, until the pipe ends."""
+        unpack = struct.Struct("<I").unpack_from
+        buf = bytearray()
+        while not self._stop.is_set():
+            try:
+                chunk = os.read(fd, PIPE_BYTES)
+            except InterruptedError:  # pragma: no cover - retried by Python itself (PEP 475)
+                continue
+            except OSError:
+                return
+            if not chunk:
+                return  # the child exited
+            buf += chunk
+            i, n = 0, len(buf)
+            while n - i >= 4:
+                m = unpack(buf, i)[0]
+                if m & _DROPS_FLAG:
+                    with self._lock:
+                        self._c["receiver_drops"] += m & ~_DROPS_FLAG
+                    i += 4
+                    continue
+                if n - i - 4 < m:
+                    break
+                if self._stop.is_set():
+                    return
+                self.handle_datagram(bytes(buf[i + 4 : i + 4 + m]))
+                i += 4 + m
+            del buf[:i]
+
+    def _run_socket(self) -> None:
         sock = self._sock
+        sock.setblocking(True)
         while not self._stop.is_set():
             try:
                 data = sock.recv(65536)

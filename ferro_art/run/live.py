@@ -20,6 +20,7 @@ import numpy as np
 
 from ..controls import Controls, resolve_overrides
 from ..scene import PresetError, load_preset
+from ..scene.animation import magnet_states
 from .pipeline import Pipeline
 
 log = logging.getLogger("ferro_art.live")
@@ -76,9 +77,61 @@ class PresetWatcher:
         return scene
 
 
+def show_presets(main: Path, show=None) -> list[Path]:
+    """The presets of a show: the main one first, then ``show`` (paths) or, by default, every
+    other ``*.toml`` in the main preset's folder (what /ferro/preset NAME may switch to)."""
+    main = Path(main)
+    others = [Path(p) for p in show] if show is not None else sorted(main.parent.glob("*.toml"))
+    out = [main]
+    for p in others:
+        if p.resolve() != main.resolve() and p.resolve() not in [q.resolve() for q in out]:
+            out.append(p)
+    return out
+
+
+class Show:
+    """Every preset of a show, prepared once (built, kernels compiled by a warm-up frame).
+
+    Presets of the same shape (``Pipeline.shape``) share one Pipeline: a switch between them is
+    a reset in place with the other scene's values. A switch or a reload therefore costs a
+    reset (ms), never a build, for any scene prepared here. A scene of a new shape (a reload
+    that changed the particle count, the container, the frame size or the grid) is the one
+    case that builds: ``prepare`` runs on the loop's thread (Taichi compiles and allocates only
+    on the main thread) and is counted in ``builds``.
+    """
+
+    def __init__(self, build):
+        self._build = build  # scene -> Pipeline (not warmed up)
+        self.pipes: list = []
+        self.scenes: dict[str, tuple] = {}  # preset name -> (path, scene)
+        self.builds = 0
+        self.build_seconds: list[float] = []
+
+    def pipeline_for(self, scene, prefer=None):
+        """A prepared Pipeline that fits ``scene`` (``prefer`` first), else a new one."""
+        for pipe in ([prefer] if prefer is not None else []) + self.pipes:
+            if pipe is not None and pipe.compatible(scene):
+                return pipe
+        t0 = time.perf_counter()
+        pipe = self._build(scene)
+        pipe.warm_up()
+        self.pipes.append(pipe)
+        self.builds += 1
+        self.build_seconds.append(time.perf_counter() - t0)
+        return pipe
+
+    def add(self, path: Path, scene) -> None:
+        self.scenes[Path(path).stem] = (Path(path), scene)
+        self.pipeline_for(scene)
+
+    def names(self) -> list[str]:
+        return list(self.scenes)
+
+
 class LiveLoop:
     def __init__(self, preset_path, arch="auto", fps=None, osc=None, preview=None, stream=None, size=None,
-                 frames=None, seconds=None, stats_file=None, render_scale=None):
+                 frames=None, seconds=None, stats_file=None, render_scale=None, show=None,
+                 audio_in=None, audio_rate=48000, audio_channels=1, stop_event=None):
         self.preset_path = Path(preset_path)
         self.scene = load_preset(self.preset_path)
         self.arch = arch
@@ -89,45 +142,105 @@ class LiveLoop:
         self.fps = float(fps or (self.scene.render.fps if self.scene.render else 30.0))
         self.max_frames = frames if frames is not None else (int(seconds * self.fps) if seconds else None)
         self.controls = Controls()
-        self.stop_event = threading.Event()
+        self.stop_event = stop_event or threading.Event()
         self.stats_file = stats_file
-        self.stats: dict = {}
         self.frame = 0
+        self.state = "compiling"
+        self.events: list = []  # (kind, name, frame, ms): resets, switches, reloads (the benchmark reads them)
         self.osc = None
         self._osc_arg = osc
-        self.watcher = PresetWatcher(self.preset_path)
-        self._build(self.scene)
-        self._start_osc()
+        self.audio_in = None
+        self.audio = None
+        self.pipe = None
         self.sinks = []
         self.preview = None
-        if preview:
+        self.out_size = self._out_size(self.scene)
+        self.stats: dict = self._stats_skeleton()
+        if preview:  # first: /stats.json answers (state "compiling") while the show is prepared
             from ..io.sinks import MjpegPreview
 
             host, port = parse_hostport(preview)
             self.preview = MjpegPreview(host, port)
             log.warning("preview on %s", self.preview.url)
+        self._publish(quiet=True)
+        self._start_osc()  # input that arrives while compiling is kept: its last values apply at frame 0
+        if audio_in is not None:
+            from ..io.audio_in import LiveAudioInput
+
+            self.audio_in = LiveAudioInput.from_scene(self.scene, audio_in, rate=audio_rate, channels=audio_channels,
+                                                         fps=self.fps)
+            self.audio_in.start()
         if stream:
             self._open_stream(stream)
+        self.show = Show(self._new_pipeline)
+        self.show_paths = show_presets(self.preset_path, show)
+        self._prepare_show()
+        self.watcher = PresetWatcher(self.preset_path)
+        self.state = "running"
+        self.stats.update(show=self.show.names(), events=self._events())
+        self._publish(quiet=True)
 
     # ---- assembly --------------------------------------------------------------------
-    def _build(self, scene):
+    def _out_size(self, scene):
         w, h = self.size if self.size else (None, None)
-        cfg_w = w or (scene.render.width if scene.render else 640)
-        cfg_h = h or (scene.render.height if scene.render else 360)
-        self.out_size = (cfg_w, cfg_h)
+        return (w or (scene.render.width if scene.render else 640), h or (scene.render.height if scene.render else 360))
+
+    def _new_pipeline(self, scene):
+        cfg_w, cfg_h = self._out_size(scene)
         # internal render size may be lower and upscaled (render_scale < 1), even sizes for H.264
         iw = max(16, int(cfg_w * self.render_scale) // 2 * 2)
         ih = max(16, int(cfg_h * self.render_scale) // 2 * 2)
-        self.pipe = Pipeline(scene, arch=self.arch, render=True, width=iw, height=ih, fps=self.fps)
-        self.pipe.sim.profile = True
-        self.pipe.renderer.profile = True
-        self.scene = scene
+        pipe = Pipeline(scene, arch=self.arch, render=True, width=iw, height=ih, fps=self.fps)
+        pipe.sim.profile = True
+        pipe.renderer.profile = True
+        return pipe
+
+    def _prepare_show(self):
+        for k, path in enumerate(self.show_paths):
+            if k > 0 and self.stop_event.is_set():
+                break  # SIGINT/SIGTERM while preparing: stop with what is ready
+            if k == 0:
+                scene = self.scene
+            else:
+                try:
+                    scene = load_preset(path)
+                except PresetError as e:  # a broken preset in the folder is left out of the show, loudly
+                    log.error("show: %s left out: %s", path.name, e)
+                    continue
+            if self._out_size(scene) != self.out_size:
+                log.error("show: %s left out: its frame size %dx%d differs from the show's %dx%d (the "
+                          "streams keep one size; pass --size)", path.name, *self._out_size(scene), *self.out_size)
+                continue
+            t0 = time.perf_counter()
+            self.stats["preparing"] = path.name
+            self._publish(quiet=True)
+            builds = self.show.builds
+            self.show.add(path, scene)
+            log.warning("show: %s ready (%s, %.1f s)", path.name,
+                        "built" if self.show.builds > builds else "shares a prepared pipeline", time.perf_counter() - t0)
+        self.stats.pop("preparing", None)
+        self._play(self.preset_path.stem, self.scene, reason=None)
+
+    def _play(self, name, scene, reason, path=None):
+        """Make ``scene`` the one that plays, from t = 0, on a prepared pipeline (reset in place)."""
+        t0 = time.perf_counter()
+        pipe = self.show.pipeline_for(scene, prefer=self.pipe)
+        pipe.reset(scene)
+        self.pipe, self.scene = pipe, scene
+        if path is not None:
+            self.preset_path = Path(path)
         self.audio = None
-        if scene.inputs is not None and scene.inputs.audio is not None:
+        if scene.inputs is not None and scene.inputs.audio is not None and self.audio_in is None:
             from ..io.audio import AudioDriver
 
-            self.audio = AudioDriver(scene.inputs.audio, self.fps)
+            self.audio = AudioDriver(scene.inputs.audio, self.fps)  # decodes the track (cached by the OS)
             self.audio.start_clock()
+        if self.audio_in is not None:
+            self.audio_in.set_mapping_from_scene(scene)
+        ms = (time.perf_counter() - t0) * 1e3
+        if reason is not None:
+            self.events.append({"kind": reason, "preset": name, "frame": self.frame, "ms": round(ms, 2)})
+            log.info("%s: %s in %.1f ms", reason, name, ms)
 
     def _start_osc(self):
         spec = self._osc_arg
@@ -154,46 +267,60 @@ class LiveLoop:
             self.sinks.append(LiveSink(lambda: FfmpegSink(target, w, h, self.fps), name=target))
 
     # ---- the loop ----------------------------------------------------------------------
-    def _apply_inputs(self, t_wall):
+    def _overrides(self, t_wall):
+        overrides = [self.controls.snapshot()]
+        if self.audio_in is not None:
+            overrides.append(dict([self.audio_in.override_now()]))
+        elif self.audio is not None:
+            i, ov = self.audio.override_at_time(t_wall)
+            overrides.append({i: ov})
+        return resolve_overrides(self.scene.magnets, self.pipe.sim.time, *overrides)
+
+    def _apply_requests(self):
+        """Preset switch, reset and hot reload, at a frame boundary."""
         name = self.controls.consume_preset()
         if name:
             self._switch_preset(name)
         if self.controls.consume_reset():
-            self._build(self.scene)
-        overrides = [self.controls.snapshot()]
-        if self.audio is not None:
-            i, ov = self.audio.override_at_time(t_wall)
-            overrides.append({i: ov})
-        self.pipe.sim.set_overrides(resolve_overrides(self.scene.magnets, self.pipe.sim.time, *overrides))
+            t0 = time.perf_counter()
+            self.pipe.reset()
+            if self.audio is not None:
+                self.audio.start_clock()
+            self.events.append({"kind": "reset", "preset": self.preset_path.stem, "frame": self.frame,
+                                "ms": round((time.perf_counter() - t0) * 1e3, 2)})
+        scene = self.watcher.poll()
+        if scene is not None:
+            try:
+                self._play(self.preset_path.stem, scene, "reload")
+            except Exception as e:  # noqa: BLE001 - keep playing the last good scene
+                log.error("preset reload failed at build: %s", e)
 
     def _switch_preset(self, name):
-        """/ferro/preset NAME: a preset from the same folder, by name only (never an arbitrary path)."""
+        """/ferro/preset NAME: a preset of the show, or from the main preset's folder, by name only
+        (never an arbitrary path)."""
         safe = Path(name).name
-        cand = self.preset_path.parent / (safe if safe.endswith(".toml") else safe + ".toml")
-        if safe != name or not cand.is_file():  # a path component, or no such preset beside this one
+        stem = safe[:-5] if safe.endswith(".toml") else safe
+        if safe != name:  # a path component
             log.error("preset %r not found in %s", name, self.preset_path.parent)
             return
-        try:
-            scene = load_preset(cand)
-        except PresetError as e:
-            log.error("preset %r rejected: %s", name, e)
+        if stem in self.show.scenes:
+            path, scene = self.show.scenes[stem]
+        else:
+            path = self.show_paths[0].parent / (stem + ".toml")
+            if not path.is_file():
+                log.error("preset %r is not in the show (%s)", name, ", ".join(self.show.names()))
+                return
+            try:
+                scene = load_preset(path)
+            except PresetError as e:
+                log.error("preset %r rejected: %s", name, e)
+                return
+            self.show.scenes[stem] = (path, scene)  # prepared now (a build, counted), reused later
+        if self._out_size(scene) != self.out_size:
+            log.error("preset %r has another frame size; the streams keep one size", name)
             return
-        self.preset_path = cand
-        self.watcher = PresetWatcher(cand)
-        self._build(scene)
-
-    def _advance(self, budget_s):
-        """1/fps of simulated time, or as much of it as fits in budget_s of wall time."""
-        sim = self.pipe.sim
-        target = sim.time + 1.0 / self.fps
-        t0 = time.perf_counter()
-        steps = 0
-        while sim.time < target - 1e-12:
-            sim.step(max_dt=target - sim.time)
-            steps += 1
-            if time.perf_counter() - t0 > budget_s:
-                break
-        return steps, sim.time >= target - 1e-12
+        self._play(stem, scene, "switch", path=path)
+        self.watcher = PresetWatcher(path)
 
     def _upscale(self, img):
         w, h = self.out_size
@@ -207,7 +334,7 @@ class LiveLoop:
         period = 1.0 / self.fps
         t_start = time.monotonic()
         next_t = t_start
-        window = {"frames": 0, "t0": time.monotonic(), "late": 0, "slow": 0, "steps": 0}
+        window = {"frames": 0, "t0": time.monotonic(), "slow": 0, "steps": 0, "simulated": 0.0}
         lat = {"seq": self.controls.last_change()[0], "last_ms": None}
         stage_ms: dict = {}
         dropped = 0
@@ -224,25 +351,28 @@ class LiveLoop:
                 next_t += missed * period
             next_t += period
             frame_t0 = time.perf_counter()
+            self._apply_requests()
             seq_before, t_change = self.controls.last_change()
-            scene = self.watcher.poll()
-            if scene is not None:
-                try:
-                    self._build(scene)
-                except Exception as e:  # noqa: BLE001 - keep playing the last good scene
-                    log.error("preset reload failed at build: %s", e)
-            self._apply_inputs(now - t_start)
-            self.pipe.sim.timings, self.pipe.renderer.timings = {}, {}
-            steps, complete = (0, True) if self.controls.paused else self._advance(SIM_SHARE * period)
-            window["steps"] += steps
-            window["slow"] += 0 if complete else 1
-            if self.controls.last_change()[0] != seq_before and self.pipe.sim.magnetics is not None:
+            pipe = self.pipe
+            pipe.sim.timings, pipe.renderer.timings = {}, {}
+            paused = self.controls.paused
+            self.state = "paused" if paused else "running"
+
+            def refresh(p, t_now=now):
                 # input arrived during the steps: refresh the field the spikes see before rendering,
                 # so the picture answers within this frame (input-to-frame latency)
-                seq_before, t_change = self.controls.last_change()
-                self._apply_inputs(time.monotonic() - t_start)
-                self.pipe.sim.magnetics.update_field(self.pipe.sim.magnet_states())
-            img = self._upscale(self.pipe.render(period))
+                nonlocal seq_before, t_change
+                if self.controls.last_change()[0] != seq_before and p.sim.magnetics is not None:
+                    seq_before, t_change = self.controls.last_change()
+                    p.sim.set_overrides(self._overrides(time.monotonic() - t_start))
+                    p.sim.magnetics.update_field(p.sim.magnet_states())
+
+            img, info = pipe.frame(self._overrides(now - t_start), 0.0 if paused else period, period,
+                                   budget_s=SIM_SHARE * period, before_render=refresh)
+            window["steps"] += info.steps
+            window["slow"] += 0 if info.complete else 1
+            window["simulated"] += info.simulated
+            img = self._upscale(img)
             for s in self.sinks:
                 s.write(img)
             if self.preview is not None:
@@ -250,7 +380,7 @@ class LiveLoop:
             if seq_before != lat["seq"]:  # the first frame that reflects a control change
                 lat["seq"] = seq_before
                 lat["last_ms"] = (time.monotonic() - t_change) * 1e3
-            for k, v in self.pipe.timings_ms().items():
+            for k, v in pipe.timings_ms().items():
                 stage_ms[k] = stage_ms.get(k, 0.0) + v
             stage_ms["frame"] = stage_ms.get("frame", 0.0) + (time.perf_counter() - frame_t0) * 1e3
             self.frame += 1
@@ -259,59 +389,108 @@ class LiveLoop:
             if el >= 1.0 or (self.max_frames is not None and self.frame >= self.max_frames):
                 nfr = max(window["frames"], 1)
                 self.stats = self._stats(window["frames"] / el, {k: v / nfr for k, v in stage_ms.items()},
-                                         dropped, lat["last_ms"], window)
+                                         dropped, lat["last_ms"], window, el)
                 self._publish()
-                window = {"frames": 0, "t0": time.monotonic(), "late": 0, "slow": 0, "steps": 0}
+                window = {"frames": 0, "t0": time.monotonic(), "slow": 0, "steps": 0, "simulated": 0.0}
                 stage_ms = {}
         return 0
 
-    def _stats(self, fps, stage_ms, dropped, latency_ms, window):
-        sink_drops = sum(s.stats()["drops"] for s in self.sinks)
-        mags = [
+    def _magnets(self):
+        states = self.pipe.sim.magnet_states() if self.pipe is not None else magnet_states(self.scene.magnets, 0.0)
+        return [
             {"position": [float(c) for c in m.position], "strength": float(m.strength), "on": bool(m.on),
              "type": m.type}
-            for m in self.pipe.sim.magnet_states()
+            for m in states
         ]
-        osc = self.osc.counters() if self.osc else {"received": 0, "rejected": 0, "accepted": 0}
+
+    def _stats_skeleton(self) -> dict:
+        """Every key of the stats, valid before the first frame (state "compiling")."""
         return {
+            "state": self.state,
+            "frame": 0,
+            "fps": 0.0,
+            "target_fps": self.fps,
+            "dropped": 0,
+            "realtime": 0.0,
+            "sim_time": 0.0,
+            "sim_steps_per_frame": 0.0,
+            "slow_motion_frames": 0,
+            "paused": False,
+            "latency_ms": None,
+            "ms": {},
+            "osc": self._osc_stats(),
+            "magnets": self._magnets(),
+            "magnetization": None if not self.scene.magnets else {
+                "method": self.scene.magnetization.method, "iterations": 0, "converged": True,
+                "unconverged_solves": 0, "reason": ""},
+            "preset": str(self.preset_path),
+            "show": [],
+            "events": {"resets": 0, "switches": 0, "reloads": 0, "builds": 0, "last": None},
+            "audio_in": None,
+            "sinks": [],
+        }
+
+    def _events(self):
+        count = lambda kind: sum(1 for e in self.events if e["kind"] == kind)  # noqa: E731
+        return {"resets": count("reset"), "switches": count("switch"), "reloads": count("reload"),
+                "builds": self.show.builds, "build_seconds": [round(b, 2) for b in self.show.build_seconds],
+                "last": self.events[-1] if self.events else None}
+
+    def _osc_stats(self):
+        if self.osc is None:
+            return {"received": 0, "accepted": 0, "rejected": 0, "kernel_drops": None}
+        return self.osc.counters()
+
+    def _stats(self, fps, stage_ms, dropped, latency_ms, window, elapsed):
+        sink_drops = sum(s.stats()["drops"] for s in self.sinks)
+        mag = self.pipe.sim.magnetics
+        st = self._stats_skeleton()
+        st.update({
             "frame": self.frame,
             "fps": round(fps, 2),
-            "target_fps": self.fps,
             "dropped": int(dropped + sink_drops),
+            # simulated seconds per wall second over the window: 1.0 is real time, less is slow motion
+            "realtime": round(window["simulated"] / max(elapsed, 1e-9), 3),
             "sim_time": round(self.pipe.sim.time, 4),
             "sim_steps_per_frame": round(window["steps"] / max(window["frames"], 1), 2),
             "slow_motion_frames": window["slow"],
             "paused": self.controls.paused,
             "latency_ms": None if latency_ms is None else round(latency_ms, 1),
             "ms": {k: round(v, 2) for k, v in stage_ms.items()},
-            "osc": {k: osc[k] for k in ("received", "accepted", "rejected") if k in osc}
-            | ({"rejected_by_reason": osc["rejected_by_reason"]} if "rejected_by_reason" in osc else {}),
-            "magnets": mags,
-            "magnetization": None if self.pipe.sim.magnetics is None else {
+            "magnetization": None if mag is None else {
+                "method": self.scene.magnetization.method,
                 "iterations": self.pipe.sim.stats.magnetization_iterations,
                 "converged": self.pipe.sim.stats.magnetization_converged,
-                "unconverged_solves": self.pipe.sim.magnetics.unconverged,
-                "reason": self.pipe.sim.magnetics.last_info.get("reason", ""),
+                "unconverged_solves": mag.unconverged,
+                "reason": mag.last_info.get("reason", ""),
             },
-            "preset": str(self.preset_path),
+            "dt_ms": round(self.pipe.sim.stats.dt * 1e3, 3),
+            "dt_limit": self.pipe.sim.stats.dt_limit,
+            "show": self.show.names(),
+            "events": self._events(),
+            "audio_in": None if self.audio_in is None else self.audio_in.stats(),
             "sinks": [s.stats() for s in self.sinks],
-        }
+        })
+        return st
 
-    def _publish(self):
+    def _publish(self, quiet=False):
         st = self.stats
-        ms = st["ms"]
-        print(
-            f"live: frame {st['frame']} {st['fps']:.1f} fps (target {st['target_fps']:g}) dropped {st['dropped']} "
-            f"frame {ms.get('frame', 0):.0f} ms (sim {sum(v for k, v in ms.items() if k.startswith('sim.')):.0f}, "
-            f"render {sum(v for k, v in ms.items() if k.startswith('render.')):.0f}) "
-            f"osc {st['osc'].get('received', 0)}/{st['osc'].get('rejected', 0)} rejected "
-            f"latency {st['latency_ms']} ms",
-            file=sys.stderr,
-            flush=True,
-        )
+        st["state"] = self.state
+        if not quiet:
+            ms = st["ms"]
+            print(
+                f"live: frame {st['frame']} {st['fps']:.1f} fps (target {st['target_fps']:g}) dropped {st['dropped']} "
+                f"realtime {st['realtime']:.2f} "
+                f"frame {ms.get('frame', 0):.0f} ms (sim {sum(v for k, v in ms.items() if k.startswith('sim.')):.0f}, "
+                f"render {sum(v for k, v in ms.items() if k.startswith('render.')):.0f}) "
+                f"osc {st['osc'].get('received', 0)}/{st['osc'].get('rejected', 0)} rejected "
+                f"latency {st['latency_ms']} ms",
+                file=sys.stderr,
+                flush=True,
+            )
         if self.preview is not None:
             self.preview.set_stats(st)
-        if self.osc is not None:
+        if self.osc is not None and not quiet:
             self.osc.send_status({"fps": st["fps"], "frame": st["frame"], "dropped": st["dropped"]})
         if self.stats_file:
             tmp = f"{self.stats_file}.tmp"
@@ -322,6 +501,8 @@ class LiveLoop:
     def close(self):
         if self.osc is not None:
             self.osc.stop()
+        if self.audio_in is not None:
+            self.audio_in.close()
         for s in self.sinks:
             s.close()
         if self.preview is not None:
@@ -329,17 +510,24 @@ class LiveLoop:
 
 
 def run_live(args) -> int:
-    loop = LiveLoop(args.preset, arch=args.arch, fps=args.fps, osc=args.osc, preview=args.preview,
-                    stream=args.stream, size=args.size, frames=args.frames, seconds=args.seconds,
-                    stats_file=args.stats_file, render_scale=args.render_scale)
+    stop_event = threading.Event()
 
     def stop(signum, frame):
-        loop.stop_event.set()
+        stop_event.set()
 
+    # installed before the show is prepared (that can take a while): a stop then ends it cleanly
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    loop = None
     try:
+        loop = LiveLoop(args.preset, arch=args.arch, fps=args.fps, osc=args.osc, preview=args.preview,
+                        stream=args.stream, size=args.size, frames=args.frames, seconds=args.seconds,
+                        stats_file=args.stats_file, render_scale=args.render_scale,
+                        show=getattr(args, "show", None), audio_in=getattr(args, "audio_in", None),
+                        audio_rate=getattr(args, "audio_rate", 48000),
+                        audio_channels=getattr(args, "audio_channels", 1), stop_event=stop_event)
         return loop.run()
     finally:
-        loop.close()
+        if loop is not None:
+            loop.close()
         for s, h in old.items():
             signal.signal(s, h)

@@ -224,7 +224,7 @@ SCHEMA = Section(
                 ),
                 "audio": Section(
                     {
-                        "file": Key("file", REQUIRED, "audio track (WAV or anything ffmpeg decodes), relative to the preset"),
+                        "file": Key("file", None, "audio track (WAV or anything ffmpeg decodes), relative to the preset; none: live --audio-in brings the sound (render and a live run without --audio-in need it)"),
                         "feature": Key("str", "envelope", "rms, envelope, low, mid, high or onset", choices=("rms", "envelope", "low", "mid", "high", "onset")),
                         "gain": Key("float", 1.0, "feature gain", lo=0.0, hi=1e4),
                         "threshold": Key("float", 0.0, "feature values below this read as 0", lo=0.0, hi=1.0),

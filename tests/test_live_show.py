@@ -1,0 +1,130 @@
+"""A show in a real live process: resets, preset switches and hot reloads at frame boundaries.
+
+A real `ferro-art live` process plays a show of two presets (another shape each) in a temporary
+folder, streams raw RGB frames to its stdout (read here, as an independent receiver would), and
+takes /ferro/reset and /ferro/preset from a real OSC client and reloads from file edits.
+What must hold: every request is applied, no reset, switch or same-shape reload builds anything
+(the builds counter stays at the two pipelines prepared at start), and frames keep coming (no
+stall of a build: a gap of several seconds, ~2-20 s here). The frame-rate bound itself (80 % in
+every 3 s window) is a measurement on a quiet machine: benchmarks/bench_live.py.
+"""
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+from pythonosc.udp_client import SimpleUDPClient
+
+ROOT = Path(__file__).resolve().parents[1]
+W, H = 160, 96
+
+
+def free_port(kind):
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def with_strength(text, value):
+    return re.sub(r"^strength = \S+", f"strength = {value:g}", text, count=1, flags=re.M)
+
+
+def test_show_resets_switches_and_reloads_without_a_build(tmp_path):
+    base = (ROOT / "presets" / "live.toml").read_text()
+    base = re.sub(r"^width = \d+", f"width = {W}", base, flags=re.M)
+    base = re.sub(r"^height = \d+", f"height = {H}", base, flags=re.M)
+    (tmp_path / "a.toml").write_text(base)
+    b = re.sub(r"^max = \[0.04, 0.04, 0.008\]", "max = [0.04, 0.04, 0.010]", base, count=1, flags=re.M)
+    assert b != base
+    (tmp_path / "b.toml").write_text(with_strength(b, 0.8))
+    osc_port, http_port = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ferro_art.cli", "live", str(tmp_path / "a.toml"), "--arch", "cpu",
+         "--osc", f"127.0.0.1:{osc_port}", "--preview", f"127.0.0.1:{http_port}", "--stream", "-",
+         "--render-scale", "1"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path, bufsize=0,
+    )
+    stamps, err = [], []
+    threading.Thread(target=lambda: err.extend(proc.stderr), daemon=True).start()
+
+    def reader():
+        n = W * H * 3
+        while True:
+            got = b""
+            while len(got) < n:
+                c = proc.stdout.read(n - len(got))
+                if not c:
+                    return
+                got += c
+            stamps.append(time.monotonic())
+
+    threading.Thread(target=reader, daemon=True).start()
+
+    def stats():
+        with urllib.request.urlopen(f"http://127.0.0.1:{http_port}/stats.json", timeout=5) as r:
+            return json.loads(r.read())
+
+    def wait(pred, timeout, what):
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            assert proc.poll() is None, f"live exited ({proc.returncode}): " + b"".join(err).decode()[-3000:]
+            try:
+                v = pred()
+                if v:
+                    return v
+            except OSError:
+                pass
+            time.sleep(0.1)
+        raise AssertionError(f"timed out waiting for {what}: " + b"".join(err).decode()[-2000:])
+
+    try:
+        # the first answer of /stats.json already has every key (here: while the show compiles)
+        first = wait(stats, 120, "the preview")
+        for key in ("state", "frame", "fps", "magnets", "realtime", "events", "osc", "ms", "latency_ms"):
+            assert key in first, key
+        assert first["state"] in ("compiling", "running") and first["magnets"][0]["type"] == "dipole"
+        st = wait(lambda: (s := stats())["state"] == "running" and s["frame"] > 5 and s, 300, "frames")
+        assert st["show"] == ["a", "b"] and st["events"]["builds"] == 2
+        assert st["magnetization"]["method"] == "krylov"
+        c = SimpleUDPClient("127.0.0.1", osc_port)
+        t_stress = time.monotonic()
+        for _ in range(20):
+            c.send_message("/ferro/reset", [])
+            time.sleep(0.1)
+        for name in ["b", "a", "b", "a"]:
+            c.send_message("/ferro/preset", name)
+            time.sleep(0.4)
+        wait(lambda: stats()["events"]["switches"] == 4, 30, "4 switches")
+        for v in (0.3, 0.7):
+            time.sleep(1.1)  # the watcher compares mtime_ns and size; a new second and a new value
+            (tmp_path / "a.toml").write_text(with_strength(base, v))
+            wait(lambda v=v: abs(stats()["magnets"][0]["strength"] - v) < 1e-9, 30, f"reload to {v}")
+        st = stats()
+        ev = st["events"]
+        assert ev["switches"] == 4 and ev["reloads"] == 2 and 1 <= ev["resets"] <= 20
+        assert ev["builds"] == 2, "a reset, switch or same-shape reload built a new pipeline"
+        frames = [s for s in stamps if s >= t_stress]
+        gaps = [b - a for a, b in zip(frames, frames[1:])]
+        assert len(frames) > 20 and max(gaps) < 2.0, f"a stall of {max(gaps):.2f} s"
+        # a reload of another shape (more fluid) does build, once, and the show goes on
+        (tmp_path / "a.toml").write_text(re.sub(r"^max = \[0.04, 0.04, 0.008\]", "max = [0.04, 0.04, 0.012]",
+                                                 base, count=1, flags=re.M))
+        wait(lambda: stats()["events"]["builds"] == 3, 120, "the new shape's build")
+        n = len(stamps)
+        wait(lambda: len(stamps) > n + 5, 60, "frames after the build")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    log = b"".join(err).decode()
+    assert proc.returncode == 0, log[-2000:]
+    assert "Traceback" not in log, log[-3000:]

@@ -60,7 +60,7 @@ def cmd_render(args) -> int:
     else:
         seconds = args.seconds if args.seconds is not None else (scene.output.seconds if scene.output else 10.0)
         frames = max(1, int(round(seconds * fps)))
-    out = args.out or (scene.output.path if scene.output and scene.output.path else f"media/{Path(args.preset).stem}.mp4")
+    out = args.out or (scene.output.path if scene.output and scene.output.path else f"out/{Path(args.preset).stem}.mp4")
     w, h = args.size if args.size else (None, None)
     n = render_to_video(scene, out, frames, fps, width=w, height=h, arch=args.arch, export=args.export, still=args.still)
     print(f"wrote {n} frames to {out}", file=sys.stderr)
@@ -126,7 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("render", help="render a preset offline to MP4 (H.264) or a PNG sequence")
     r.add_argument("preset", help="preset TOML file")
     r.add_argument("--out", default=None, help="output .mp4/.ts/.mkv file, or a folder (or .png) for PNG frames "
-                   "(default: output.path, else media/PRESET.mp4)")
+                   "(default: output.path, else out/PRESET.mp4)")
     g = r.add_mutually_exclusive_group()
     g.add_argument("--frames", type=int, default=None, help="number of frames")
     g.add_argument("--seconds", type=float, default=None, help="length in simulated seconds (default: output.seconds)")

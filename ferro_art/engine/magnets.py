@@ -368,6 +368,9 @@ class MagnetSet:
 
     def update(self, states: Sequence) -> None:
         """Copy the MagnetStates that are on into the fields (values only: no recompile)."""
+        states = list(states)
+        if states == self.states:
+            return  # the same magnets as last step (no input, no keyframe): 7 field uploads saved
         on = [s for s in states if s.on]
         if len(on) > self.max_magnets:
             raise ValueError(f"{len(on)} magnets on, MagnetSet holds {self.max_magnets}")
@@ -400,7 +403,7 @@ class MagnetSet:
         self.radius.from_numpy(radius)
         self.core.from_numpy(core)
         self.count[None] = len(on)
-        self.states = list(states)
+        self.states = states
 
     @ti.func
     def _h_one(self, k, x):

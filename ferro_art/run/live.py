@@ -25,8 +25,11 @@ from .pipeline import Pipeline
 
 log = logging.getLogger("ferro_art.live")
 
-# share of the frame period the simulation may use; the rest is for spikes, render and sinks
+# The simulation may use what the rest of the frame (spikes, render, upscale, sinks: measured, a
+# running mean) leaves of the frame period, less a margin for jitter, and never less than SIM_SHARE.
+# (A fixed 40 % left ~10 ms of every 67 ms frame unused on the live preset.)
 SIM_SHARE = 0.4
+FRAME_MARGIN = 0.15
 
 
 def parse_hostport(text: str, default_host="127.0.0.1"):
@@ -338,6 +341,7 @@ class LiveLoop:
         lat = {"seq": self.controls.last_change()[0], "last_ms": None}
         stage_ms: dict = {}
         dropped = 0
+        other_s = 0.5 * period  # running mean of a frame's non-simulation time
         while not self.stop_event.is_set():
             if self.max_frames is not None and self.frame >= self.max_frames:
                 break
@@ -367,8 +371,9 @@ class LiveLoop:
                     p.sim.set_overrides(self._overrides(time.monotonic() - t_start))
                     p.sim.magnetics.update_field(p.sim.magnet_states())
 
+            budget = max(SIM_SHARE * period, (1.0 - FRAME_MARGIN) * period - other_s)
             img, info = pipe.frame(self._overrides(now - t_start), 0.0 if paused else period, period,
-                                   budget_s=SIM_SHARE * period, before_render=refresh)
+                                   budget_s=budget, before_render=refresh)
             window["steps"] += info.steps
             window["slow"] += 0 if info.complete else 1
             window["simulated"] += info.simulated
@@ -382,7 +387,11 @@ class LiveLoop:
                 lat["last_ms"] = (time.monotonic() - t_change) * 1e3
             for k, v in pipe.timings_ms().items():
                 stage_ms[k] = stage_ms.get(k, 0.0) + v
-            stage_ms["frame"] = stage_ms.get("frame", 0.0) + (time.perf_counter() - frame_t0) * 1e3
+            frame_s = time.perf_counter() - frame_t0
+            stage_ms["frame"] = stage_ms.get("frame", 0.0) + frame_s * 1e3
+            # the budget check runs after a step, so the sim overruns it by up to one step: that
+            # overrun is left out of "other" (it is the sim's), the rest is what render & co. need
+            other_s += 0.2 * (max(0.0, frame_s - info.sim_ms * 1e-3) - other_s)
             self.frame += 1
             window["frames"] += 1
             el = time.monotonic() - window["t0"]

@@ -121,7 +121,9 @@ class Pipeline:
         while sim.time < target - 1e-12:
             sim.step(max_dt=target - sim.time)
             steps += 1
-            if budget_s is not None and time.perf_counter() - t0 > budget_s:
+            el = time.perf_counter() - t0
+            # stop before a step that would not fit (the mean step so far predicts the next)
+            if budget_s is not None and el + el / steps > budget_s:
                 break
         return steps, sim.time >= target - 1e-12
 

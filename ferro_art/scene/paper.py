@@ -67,7 +67,7 @@ def paper_preset() -> dict:
         ],
         "magnetization": {"method": "fixed_point"},
         "render": {"width": 640, "height": 360},
-        "output": {"path": "media/paper_table1.mp4", "seconds": 10.0},
+        "output": {"path": "out/paper_table1.mp4", "seconds": 10.0},
     }
 
 

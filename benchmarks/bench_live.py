@@ -183,7 +183,7 @@ def main():
         time.sleep(1.0)
     base = show_a.read_text()
     for i in range(a.reloads):
-        s = 0.3 + 0.05 * i
+        s = 0.3 + 0.045 * i  # never the preset's own 0.5: each write is a change
         new_text = set_strength(base, value=s)
         assert new_text != base
         show_a.write_text(new_text)

@@ -221,6 +221,21 @@ def main():
     print(f"resident memory: {rss_before:.0f} MB before, {rss_after:.0f} MB after "
           f"({(rss_after / rss_before - 1) * 100:+.1f} %)")
 
+    # 2b. a reload of a new shape (more fluid): the one case that builds, on the loop's thread
+    builds0 = stats().get("events", {}).get("builds")
+    time.sleep(1.1)
+    t_req = time.monotonic()
+    show_a.write_text(re.sub(r"^max = \[([^,]+), ([^,]+), ([^\]]+)\]", lambda m: f"max = [{m.group(1)}, {m.group(2)}, "
+                             f"{float(m.group(3)) * 1.5:g}]", base, count=1, flags=re.M))
+    while stats().get("events", {}).get("builds") == builds0 and time.monotonic() - t_req < 300:
+        time.sleep(0.2)
+    time.sleep(2.0)
+    ev = stats().get("events", {})
+    fr = [s for s in stamps if s >= t_req]
+    gaps = [b - a_ for a_, b in zip(fr, fr[1:])]
+    print(f"reload of a new shape: built in {ev.get('build_seconds', [None])[-1]} s on the loop's thread; "
+          f"longest frame gap {max(gaps, default=float('nan')) * 1e3:.0f} ms")
+
     # 3. burst
     if a.burst:
         before = stats().get("osc", {})

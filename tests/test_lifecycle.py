@@ -84,8 +84,43 @@ def test_reload_of_the_same_shape_matches_a_fresh_build(pipe):
 
 def test_a_new_shape_is_refused(pipe):
     raw = _scene().to_dict()
-    raw["fluid"][0]["max"][2] = 0.010  # one more layer: more particles
+    raw["fluid"][0]["max"][2] = 0.030  # 6,000 particles: past live.toml's capacity of 3,200
     bigger = load_preset(raw)
     assert not pipe.compatible(bigger)
     with pytest.raises(ValueError, match="shape"):
         pipe.reset(bigger)
+
+
+def test_more_fluid_within_the_capacity_reuses_the_fields(pipe):
+    # presets/live.toml reserves particles.capacity = 3200 for 1600 particles: a reload with a deeper
+    # pool (2000 particles) runs in the same fields and equals a fresh build with the same capacity
+    raw = _scene().to_dict()
+    raw["fluid"][0]["max"][2] = 0.010
+    deeper = load_preset(raw)
+    assert pipe.compatible(deeper)
+    trees = _trees()
+    pipe.reset(deeper)
+    assert _trees() == trees and pipe.sim.n == 2000 and pipe.sim.p.cap == 3200
+    x1, h1, im1 = _run(pipe)
+    fresh = Pipeline(deeper, arch="cpu")
+    x2, h2, im2 = _run(fresh)
+    assert np.array_equal(x1, x2) and np.array_equal(h1, h2)
+    assert all(np.array_equal(a, b) for a, b in zip(im1, im2))
+    pipe.reset(_scene())
+    assert pipe.sim.n == 1600 and pipe.sim.positions().shape == (1600, 3)
+
+
+def test_capacity_leaves_the_results_unchanged():
+    # the same scene with and without spare capacity: the same steps bit for bit (the unused slots
+    # are never read; boundary indices only move up, and the grid keeps fluid before boundary)
+    from ferro_art.engine.simulation import Simulation
+
+    raw = load_preset("presets/test_small.toml").to_dict()
+    a = Simulation(load_preset(raw), arch="cpu")
+    raw["particles"]["capacity"] = a.n + 777
+    b = Simulation(load_preset(raw), arch="cpu")
+    assert b.p.cap == a.n + 777
+    for sim in (a, b):
+        for _ in range(5):
+            sim.step()
+    assert np.array_equal(a.positions(), b.positions()) and np.array_equal(a.velocities()[: a.n], b.velocities()[: a.n])

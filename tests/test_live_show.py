@@ -41,9 +41,14 @@ def test_show_resets_switches_and_reloads_without_a_build(tmp_path):
     base = re.sub(r"^width = \d+", f"width = {W}", base, flags=re.M)
     base = re.sub(r"^height = \d+", f"height = {H}", base, flags=re.M)
     (tmp_path / "a.toml").write_text(base)
+    # b: more fluid (within live.toml's particles.capacity: shares a's fields) and another magnet
     b = re.sub(r"^max = \[0.04, 0.04, 0.008\]", "max = [0.04, 0.04, 0.010]", base, count=1, flags=re.M)
     assert b != base
     (tmp_path / "b.toml").write_text(with_strength(b, 0.8))
+    # c: another container (another shape): its own fields
+    c_text = re.sub(r"^size = \[0.04, 0.04, 0.04\]", "size = [0.04, 0.04, 0.03]", base, count=1, flags=re.M)
+    assert c_text != base
+    (tmp_path / "c.toml").write_text(c_text)
     osc_port, http_port = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
     proc = subprocess.Popen(
         [sys.executable, "-m", "ferro_art.cli", "live", str(tmp_path / "a.toml"), "--arch", "cpu",
@@ -91,14 +96,14 @@ def test_show_resets_switches_and_reloads_without_a_build(tmp_path):
             assert key in first, key
         assert first["state"] in ("compiling", "running") and first["magnets"][0]["type"] == "dipole"
         st = wait(lambda: (s := stats())["state"] == "running" and s["frame"] > 5 and s, 300, "frames")
-        assert st["show"] == ["a", "b"] and st["events"]["builds"] == 2
+        assert st["show"] == ["a", "b", "c"] and st["events"]["builds"] == 2  # a and b share one
         assert st["magnetization"]["method"] == "krylov"
         c = SimpleUDPClient("127.0.0.1", osc_port)
         t_stress = time.monotonic()
         for _ in range(20):
             c.send_message("/ferro/reset", [])
             time.sleep(0.1)
-        for name in ["b", "a", "b", "a"]:
+        for name in ["b", "c", "b", "a"]:
             c.send_message("/ferro/preset", name)
             time.sleep(0.4)
         wait(lambda: stats()["events"]["switches"] == 4, 30, "4 switches")
@@ -112,9 +117,17 @@ def test_show_resets_switches_and_reloads_without_a_build(tmp_path):
         assert ev["builds"] == 2, "a reset, switch or same-shape reload built a new pipeline"
         frames = [s for s in stamps if s >= t_stress]
         gaps = [b - a for a, b in zip(frames, frames[1:])]
-        assert len(frames) > 20 and max(gaps) < 2.0, f"a stall of {max(gaps):.2f} s"
-        # a reload of another shape (more fluid) does build, once, and the show goes on
+        # a build stalls 10-20 s here; a reset or switch costs ms (4 s leaves room for a loaded CI machine)
+        assert len(frames) > 20 and max(gaps) < 4.0, f"a stall of {max(gaps):.2f} s"
+        # a reload with more fluid, within the capacity: the same fields, no build
+        time.sleep(1.1)
         (tmp_path / "a.toml").write_text(re.sub(r"^max = \[0.04, 0.04, 0.008\]", "max = [0.04, 0.04, 0.012]",
+                                                 base, count=1, flags=re.M))
+        wait(lambda: stats()["events"]["reloads"] == 3, 30, "the reload with more fluid")
+        assert stats()["events"]["builds"] == 2
+        # a reload beyond the capacity is a new shape: it builds, once, and the show goes on
+        time.sleep(1.1)
+        (tmp_path / "a.toml").write_text(re.sub(r"^max = \[0.04, 0.04, 0.008\]", "max = [0.04, 0.04, 0.024]",
                                                  base, count=1, flags=re.M))
         wait(lambda: stats()["events"]["builds"] == 3, 120, "the new shape's build")
         n = len(stamps)

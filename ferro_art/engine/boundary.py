@@ -42,7 +42,7 @@ def wall_particles(size, spacing: float) -> np.ndarray:
 def boundary_volumes(p: ti.template()):
     """Akinci 2012: V_b = 1 / sum over boundary neighbours (self included) of W."""
     h2 = p.h * p.h
-    for b in range(p.n_fluid, p.n_total):
+    for b in range(p.cap, p.n_total):
         ci = p.grid.cell_coord(p.x[b])
         s = cubic(0.0, p.h)
         for off in ti.grouped(ti.ndrange((-1, 2), (-1, 2), (-1, 2))):
@@ -51,7 +51,7 @@ def boundary_volumes(p: ti.template()):
                 c = p.grid.cell_index(cc)
                 for k in range(p.grid.cell_start[c], p.grid.cell_start[c + 1]):
                     j = p.grid.sorted[k]
-                    if j >= p.n_fluid and j != b:
+                    if j >= p.cap and j != b:
                         r2 = (p.x[b] - p.x[j]).norm_sqr()
                         if r2 < h2:
                             s += cubic(ti.sqrt(r2), p.h)
@@ -61,13 +61,13 @@ def boundary_volumes(p: ti.template()):
 @ti.kernel
 def split_density(p: ti.template(), rho_f: ti.template(), rho_b: ti.template()):
     """Fluid and boundary parts of each fluid particle's density ratio (for calibration)."""
-    for i in range(p.n_fluid):
+    for i in range(p.nf[None]):
         f = p.V0 * cubic(0.0, p.h)
         b = 0.0
         for k in range(p.grid.nb_count[i]):
             j = p.grid.nb[i, k]
             w = p.vol[j] * cubic((p.x[i] - p.x[j]).norm(), p.h)
-            if j < p.n_fluid:
+            if j < p.cap:
                 f += w
             else:
                 b += w
@@ -86,14 +86,14 @@ def calibrate_boundary(p, x_fluid: np.ndarray, size) -> float:
     # two per-step scratch fields of the particles hold the split (nothing allocated: a reset calls this)
     rf, rb = p.factor, p.s
     split_density(p, rf, rb)
-    rf, rb = rf.to_numpy(), rb.to_numpy()
+    rf, rb = rf.to_numpy()[:n], rb.to_numpy()[:n]
     x = x_fluid
     floor = (x[:, 2] < p.spacing) & np.all((x[:, :2] > p.h) & (x[:, :2] < np.asarray(size)[:2] - p.h), axis=1)
     if floor.sum() < 4:
         return 1.0
     gamma = float(np.clip(np.median((1.0 - rf[floor]) / np.maximum(rb[floor], 1e-6)), 0.2, 2.0))
     vol = p.vol.to_numpy()
-    vol[n:] *= gamma
+    vol[p.cap:] *= gamma  # the boundary (slots from cap on)
     p.vol.from_numpy(vol)
     return gamma
 
@@ -102,7 +102,7 @@ def calibrate_boundary(p, x_fluid: np.ndarray, size) -> float:
 def enforce_container(p: ti.template(), size: ti.types.vector(3, ti.f32), margin: ti.f32) -> ti.i32:
     """Clamp fluid into [margin, size - margin] and remove outward velocity; returns how many were clamped."""
     clamped = 0
-    for i in range(p.n_fluid):
+    for i in range(p.nf[None]):
         for a in ti.static(range(3)):
             if p.x[i][a] < margin:
                 p.x[i][a] = margin

@@ -6,7 +6,7 @@ from .kernels import cubic
 
 @ti.kernel
 def compute_density(p: ti.template()):
-    for i in range(p.n_fluid):
+    for i in range(p.nf[None]):
         s = p.V0 * cubic(0.0, p.h)
         for k in range(p.grid.nb_count[i]):
             j = p.grid.nb[i, k]

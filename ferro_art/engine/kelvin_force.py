@@ -20,12 +20,12 @@ MU0 = 4e-7 * 3.141592653589793
 
 @ti.kernel
 def add_kelvin_force(p: ti.template(), H: ti.template(), chi: ti.f32, a_max: ti.f32, symmetric: ti.i32):
-    for i in range(p.n_fluid):
+    for i in range(p.nf[None]):
         phi_i = 0.5 * MU0 * chi * H[i].norm_sqr()
         g = ti.Vector([0.0, 0.0, 0.0])
         for k in range(p.grid.nb_count[i]):
             j = p.grid.nb[i, k]
-            if j < p.n_fluid:
+            if j < p.cap:
                 phi_j = 0.5 * MU0 * chi * H[j].norm_sqr()
                 w = p.vol[j] / p.rho[j] * cubic_grad(p.x[i] - p.x[j], p.h)
                 if symmetric:

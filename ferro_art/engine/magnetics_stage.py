@@ -33,9 +33,10 @@ class MagneticsStage:
         s = sim.scene
         self.sim = sim
         self.magnets = MagnetSet(max(1, len(s.magnets)))
-        self.h_ext = ti.Vector.field(3, ti.f32, sim.n)
-        self.h_ext_solved = ti.Vector.field(3, ti.f32, sim.n)  # H_ext that the current H was solved with
-        self.solver = MagnetizationSolver(sim.n)
+        cap = sim.p.cap  # sized for the capacity: a scene with fewer particles reuses them
+        self.h_ext = ti.Vector.field(3, ti.f32, cap)
+        self.h_ext_solved = ti.Vector.field(3, ti.f32, cap)  # H_ext that the current H was solved with
+        self.solver = MagnetizationSolver(cap)
         self.configure(s)
         self.reset()
 

@@ -41,11 +41,17 @@ class NeighbourGrid:
     def cell_index(self, c):
         return (c[0] * self.dims[1] + c[1]) * self.dims[2] + c[2]
 
+    @ti.func
+    def slot(self, k, nf, cap):
+        """The k-th particle in the grid: fluid slots [0, nf), then the boundary from slot cap on."""
+        return k if k < nf else cap + (k - nf)
+
     @ti.kernel
-    def _count(self, x: ti.template(), n: ti.i32):
+    def _count(self, x: ti.template(), nf: ti.i32, cap: ti.i32, m: ti.i32):
         for c in range(self.n_cells):
             self.cell_count[c] = 0
-        for i in range(n):
+        for k in range(m):
+            i = self.slot(k, nf, cap)
             c = self.cell_index(self.cell_coord(x[i]))
             self.cell_of[i] = c
             self.rank[i] = ti.atomic_add(self.cell_count[c], 1)
@@ -57,19 +63,20 @@ class NeighbourGrid:
             self.cell_start[c + 1] = self.cell_start[c] + self.cell_count[c]
 
     @ti.kernel
-    def _scatter(self, n: ti.i32):
-        for i in range(n):
+    def _scatter(self, nf: ti.i32, cap: ti.i32, m: ti.i32):
+        for k in range(m):
+            i = self.slot(k, nf, cap)
             self.sorted[self.cell_start[self.cell_of[i]] + self.rank[i]] = i
         # insertion sort inside each cell: the lists are short (~10), and a fixed order makes sums reproducible
         for c in range(self.n_cells):
             a, b = self.cell_start[c], self.cell_start[c + 1]
             for k in range(a + 1, b):
                 v = self.sorted[k]
-                m = k - 1
-                while m >= a and self.sorted[m] > v:
-                    self.sorted[m + 1] = self.sorted[m]
-                    m -= 1
-                self.sorted[m + 1] = v
+                m2 = k - 1
+                while m2 >= a and self.sorted[m2] > v:
+                    self.sorted[m2 + 1] = self.sorted[m2]
+                    m2 -= 1
+                self.sorted[m2 + 1] = v
 
     @ti.kernel
     def _lists(self, x: ti.template(), n_query: ti.i32):
@@ -91,9 +98,11 @@ class NeighbourGrid:
                                 self.overflow[None] += 1
             self.nb_count[i] = cnt
 
-    def build(self, x, n_total: int, n_query: int):
-        """Rebuild the grid over x[0:n_total] and the neighbour lists of x[0:n_query]."""
-        self._count(x, n_total)
+    def build(self, x, n_fluid: int, cap: int, n_boundary: int):
+        """Rebuild the grid over the fluid x[0:n_fluid] and the boundary x[cap:cap+n_boundary], and
+        the neighbour lists of the fluid."""
+        m = n_fluid + n_boundary
+        self._count(x, n_fluid, cap, m)
         self._prefix_sum()
-        self._scatter(n_total)
-        self._lists(x, n_query)
+        self._scatter(n_fluid, cap, m)
+        self._lists(x, n_fluid)

@@ -1,6 +1,12 @@
 """The particle state: one place declares every per-particle attribute.
 
-Fluid particles are indices [0, n_fluid), static boundary particles [n_fluid, n_total).
+Fields are sized for a *capacity* of fluid particles: fluid particles are indices [0, count) of
+the slots [0, cap), static boundary particles are [cap, n_total). ``cap`` is a compile-time
+constant of the kernels (the index that tells fluid from boundary); ``count`` is a runtime value
+(``nf[None]`` in the kernels), so a scene with fewer fluid particles -- a live reload that
+changed the fluid blocks, another preset of the show -- runs in the same fields with the same
+compiled kernels. Slots [count, cap) are never read: every loop runs to count and the
+neighbour grid holds only the fluid in use and the boundary.
 Densities are stored as the ratio rho / rho0 (O(1) numbers in f32); volumes in m^3.
 """
 
@@ -11,15 +17,17 @@ from .neighbours import NeighbourGrid
 
 @ti.data_oriented
 class Particles:
-    def __init__(self, n_fluid: int, n_boundary: int, spacing: float, h: float, rest_density: float, grid_lo, grid_hi):
-        self.n_fluid = n_fluid
-        self.n_total = n_fluid + n_boundary
+    def __init__(self, capacity: int, n_boundary: int, spacing: float, h: float, rest_density: float, grid_lo, grid_hi):
+        self.cap = int(capacity)
+        self.n_boundary = int(n_boundary)
+        self.n_total = self.cap + self.n_boundary
         self.spacing = float(spacing)
         self.h = float(h)
         self.rho0 = float(rest_density)
         self.V0 = float(spacing) ** 3  # fluid particle volume at rest
-        n, nf = self.n_total, n_fluid
+        n, nf = self.n_total, self.cap
         vec = lambda m: ti.Vector.field(3, ti.f32, m)  # noqa: E731
+        self.nf = ti.field(ti.i32, ())  # fluid particles in use (<= cap)
         self.x = vec(n)  # position [m]
         self.v = vec(nf)  # velocity [m/s]
         self.a = vec(nf)  # non-pressure acceleration [m/s^2]
@@ -31,6 +39,18 @@ class Particles:
         self.s = ti.field(ti.f32, nf)  # solver residual scratch
         self.normal = vec(nf)  # Akinci 2013 surface normal (scaled by h)
         self.grid = NeighbourGrid(grid_lo, grid_hi, h, n, nf)
+        self.count = 0
+
+    def set_count(self, n: int) -> None:
+        if not 0 <= n <= self.cap:
+            raise ValueError(f"{n} fluid particles do not fit the capacity {self.cap}")
+        self.count = int(n)
+        self.nf[None] = self.count
+
+    @property
+    def n_fluid(self) -> int:
+        """Fluid particles in use (a Python int: for host code, never read inside a kernel)."""
+        return self.count
 
     def neighbours(self):
-        self.grid.build(self.x, self.n_total, self.n_fluid)
+        self.grid.build(self.x, self.count, self.cap, self.n_boundary)

@@ -37,7 +37,7 @@ def compute_factor(p: ti.template(), gw: ti.template()):
     """a_i, and V_j grad W_ij of every neighbour pair, kept in gw for the step: positions do not move
     during the two solves, so each of their ~15 passes reads the gradient instead of recomputing it
     (measured: the solves took ~40 % less time on the live preset)."""
-    for i in range(p.n_fluid):
+    for i in range(p.nf[None]):
         gsum = ti.Vector([0.0, 0.0, 0.0])
         g2 = 0.0
         for k in range(p.grid.nb_count[i]):
@@ -45,7 +45,7 @@ def compute_factor(p: ti.template(), gw: ti.template()):
             g = p.vol[j] * cubic_grad(p.x[i] - p.x[j], p.h)
             gw[i, k] = g
             gsum += g
-            if j < p.n_fluid:
+            if j < p.cap:
                 g2 += g.norm_sqr()
         d = gsum.norm_sqr() + g2
         # too few neighbours (spray): no pressure, as in SPlisHSPlasH
@@ -59,7 +59,7 @@ def density_rate(p: ti.template(), gw: ti.template(), i):
     for k in range(p.grid.nb_count[i]):
         j = p.grid.nb[i, k]
         vj = ti.Vector([0.0, 0.0, 0.0])
-        if j < p.n_fluid:
+        if j < p.cap:
             vj = p.v[j]
         d += (p.v[i] - vj).dot(gw[i, k])
     return d
@@ -69,7 +69,7 @@ def density_rate(p: ti.template(), gw: ti.template(), i):
 def _divergence_residual(p: ti.template(), gw: ti.template(), dt: ti.f32) -> ti.i64:
     """s_i = D(rho/rho0)/Dt (signed, so the warm-started k can relax); error = mean compression * dt."""
     total = ti.i64(0)
-    for i in range(p.n_fluid):
+    for i in range(p.nf[None]):
         d = density_rate(p, gw, i)
         if p.rho[i] < 1.0 - 1e-3 or p.grid.nb_count[i] < 20:
             d = -1e30  # free surface / spray: no divergence pressure (k -> 0 in _update_k)
@@ -82,7 +82,7 @@ def _divergence_residual(p: ti.template(), gw: ti.template(), dt: ti.f32) -> ti.
 @ti.kernel
 def _density_residual(p: ti.template(), gw: ti.template(), dt: ti.f32) -> ti.i64:
     total = ti.i64(0)
-    for i in range(p.n_fluid):
+    for i in range(p.nf[None]):
         pred = p.rho[i] + dt * density_rate(p, gw, i)
         target = ti.max(1.0, p.rho[i] - MAX_DECOMPRESSION)  # rest density unless far compressed
         p.s[i] = pred - target
@@ -93,7 +93,7 @@ def _density_residual(p: ti.template(), gw: ti.template(), dt: ti.f32) -> ti.i64
 @ti.kernel
 def _update_k(p: ti.template(), kf: ti.template(), dt: ti.f32, scale: ti.f32):
     """k_i <- max(k_i + s_i a_i * scale, 0); kf holds the increment to apply next in p.s."""
-    for i in range(p.n_fluid):
+    for i in range(p.nf[None]):
         old = kf[i]
         new = 0.0
         if p.factor[i] > 0.0:
@@ -104,16 +104,16 @@ def _update_k(p: ti.template(), kf: ti.template(), dt: ti.f32, scale: ti.f32):
 
 @ti.kernel
 def _apply(p: ti.template(), gw: ti.template(), inc: ti.template(), dv_out: ti.template(), dt: ti.f32):
-    for i in range(p.n_fluid):
+    for i in range(p.nf[None]):
         dv = ti.Vector([0.0, 0.0, 0.0])
         for k in range(p.grid.nb_count[i]):
             j = p.grid.nb[i, k]
             kj = 0.0  # boundary: only i's own pressure acts (matches the boundary term of the density rate)
-            if j < p.n_fluid:
+            if j < p.cap:
                 kj = inc[j]
             dv -= (inc[i] + kj) * gw[i, k]
         dv_out[i] = dv  # Jacobi: all increments from the old velocities, then applied at once
-    for i in range(p.n_fluid):
+    for i in range(p.nf[None]):
         p.v[i] += dt * dv_out[i]
 
 
@@ -130,9 +130,9 @@ class DFSPH:
     def __init__(self, p, cfg):
         self.p = p
         self.cfg = cfg
-        self.inc = ti.field(ti.f32, p.n_fluid)
-        self.dv = ti.Vector.field(3, ti.f32, p.n_fluid)
-        self.gw = ti.Vector.field(3, ti.f32, (p.n_fluid, MAX_NEIGHBOURS))  # V_j grad W_ij per neighbour slot
+        self.inc = ti.field(ti.f32, p.cap)
+        self.dv = ti.Vector.field(3, ti.f32, p.cap)
+        self.gw = ti.Vector.field(3, ti.f32, (p.cap, MAX_NEIGHBOURS))  # V_j grad W_ij per neighbour slot
         self.last = {"density_iterations": 0, "divergence_iterations": 0, "density_error": 0.0}
 
     def compute_factor(self):

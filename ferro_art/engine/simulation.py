@@ -44,19 +44,19 @@ def fluid_positions(scene) -> np.ndarray:
 
 @ti.kernel
 def _clear_and_gravity(p: ti.template(), g: ti.types.vector(3, ti.f32)):
-    for i in range(p.n_fluid):
+    for i in range(p.nf[None]):
         p.a[i] = g
 
 
 @ti.kernel
 def _kick(p: ti.template(), dt: ti.f32):
-    for i in range(p.n_fluid):
+    for i in range(p.nf[None]):
         p.v[i] += dt * p.a[i]
 
 
 @ti.kernel
 def _drift(p: ti.template(), dt: ti.f32):
-    for i in range(p.n_fluid):
+    for i in range(p.nf[None]):
         p.x[i] += dt * p.v[i]
 
 
@@ -76,20 +76,25 @@ class StepStats:
 def state_shape(scene) -> tuple:
     """What the Taichi fields and compiled kernels of a Simulation depend on.
 
-    Two scenes with the same shape share one Simulation: particle counts (fluid from the blocks,
-    boundary from the container), the spacing and rest density (compile-time constants of the
-    SPH kernels), the pressure solver and the number of magnets (the magnetics fields). All other
-    values (magnets, material constants but rho0, solver tolerances, seed) are set by reset().
+    Two scenes with the same shape share one Simulation if the fluid fits its capacity
+    (:func:`fluid_capacity`): the container (the boundary particles and the grid), the spacing and
+    rest density (compile-time constants of the SPH kernels), the pressure solver and the number
+    of magnets (the magnetics fields). All other values (the fluid blocks up to the capacity,
+    magnets, material constants but rho0, solver tolerances, seed) are set by reset().
     """
     s = scene
     return (
-        ("fluid_particles", count_fluid_particles(s)),
         ("container", tuple(float(c) for c in s.container.size)),
         ("spacing", float(s.particles.spacing)),
         ("rest_density", float(s.material.rest_density)),
         ("pressure", s.solver.pressure),
         ("magnets", len(s.magnets)),
     )
+
+
+def fluid_capacity(scene) -> int:
+    """Fluid particles the fields hold: the scene's own count, or ``particles.capacity`` if larger."""
+    return max(count_fluid_particles(scene), int(scene.particles.capacity))
 
 
 def _shape_diff(a, b) -> str:
@@ -111,11 +116,12 @@ class Simulation:
         xf = fluid_positions(s)
         xb = wall_particles(self.size, dx).astype(np.float32)
         self.n = len(xf)
+        self.capacity = fluid_capacity(s)
         pad = self.h
         # every Taichi field of the scene is allocated here, once: reset() and a reload of a scene
         # of the same shape (state_shape) write into them, so the kernels compiled for these
         # fields are reused (a new field instance would compile every kernel again: ~2-20 s)
-        self.p = p = Particles(self.n, len(xb), dx, self.h, s.material.rest_density, -pad * np.ones(3), self.size + pad)
+        self.p = p = Particles(self.capacity, len(xb), dx, self.h, s.material.rest_density, -pad * np.ones(3), self.size + pad)
         self._xb = xb
         self.pressure = None
         if s.solver.pressure == "dfsph":
@@ -150,7 +156,10 @@ class Simulation:
     def _initial_state(self, xf):
         """Particles at their start positions, at rest; every warm start and counter cleared."""
         p = self.p
-        p.x.from_numpy(np.concatenate([xf, self._xb]))
+        self.n = len(xf)
+        p.set_count(self.n)
+        unused = np.zeros((p.cap - self.n, 3), np.float32)  # slots past the count: never read
+        p.x.from_numpy(np.concatenate([xf, unused, self._xb]))
         p.vol.fill(p.V0)
         p.v.fill(0.0)
         p.a.fill(0.0)
@@ -170,8 +179,9 @@ class Simulation:
         self.timings: dict = {}
 
     def compatible(self, scene) -> bool:
-        """True when ``scene`` fits the fields allocated here (see :func:`state_shape`)."""
-        return state_shape(scene) == self.shape
+        """True when ``scene`` fits the fields allocated here (see :func:`state_shape`): the same
+        shape and at most ``capacity`` fluid particles."""
+        return state_shape(scene) == self.shape and count_fluid_particles(scene) <= self.capacity
 
     def reset(self, scene=None) -> None:
         """Back to t = 0 in place: no field is allocated, no kernel compiled.
@@ -181,7 +191,10 @@ class Simulation:
         """
         if scene is not None:
             if not self.compatible(scene):
-                raise ValueError("scene does not fit this Simulation's fields: " + _shape_diff(self.shape, state_shape(scene)))
+                n = count_fluid_particles(scene)
+                why = _shape_diff(self.shape, state_shape(scene)) if state_shape(scene) != self.shape else \
+                    f"{n} fluid particles > capacity {self.capacity}"
+                raise ValueError("scene does not fit this Simulation's fields (shape): " + why)
             self._configure(scene)
         self._initial_state(fluid_positions(self.scene))
         self.resets += 1
@@ -281,18 +294,18 @@ class Simulation:
         return self.p.x.to_numpy()[: self.n]
 
     def velocities(self) -> np.ndarray:
-        return self.p.v.to_numpy()
+        return self.p.v.to_numpy()[: self.n]
 
     def densities(self) -> np.ndarray:
         """Density in kg/m^3."""
-        return self.p.rho.to_numpy() * self.p.rho0
+        return self.p.rho.to_numpy()[: self.n] * self.p.rho0
 
     def pressures(self) -> np.ndarray:
         """Pressure in Pa. DFSPH: rho0 (k + k_v), both solves act as pressure on the velocities
         (Bender & Koschier 2017); WCSPH: the Tait pressure."""
-        k = self.p.k.to_numpy()
+        k = self.p.k.to_numpy()[: self.n]
         if self.pressure is not None:
-            k = k + self.p.kv.to_numpy()
+            k = k + self.p.kv.to_numpy()[: self.n]
         return k * self.p.rho0
 
     def magnetic_field(self):

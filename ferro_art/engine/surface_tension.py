@@ -27,11 +27,11 @@ CALIBRATION_PAPER = 1.0 / 21.0
 def add_paper_surface_tension(p: ti.template(), sigma: ti.f32):
     dx = p.spacing
     coef = CALIBRATION_PAPER * sigma * dx * dx / (p.rho0 * p.V0)  # k / m_i
-    for i in range(p.n_fluid):
+    for i in range(p.nf[None]):
         acc = ti.Vector([0.0, 0.0, 0.0])
         for k in range(p.grid.nb_count[i]):
             j = p.grid.nb[i, k]
-            if j < p.n_fluid:
+            if j < p.cap:
                 xji = p.x[j] - p.x[i]
                 r = ti.max(xji.norm(), 0.5 * dx)
                 acc += xji / (r * r)
@@ -40,11 +40,11 @@ def add_paper_surface_tension(p: ti.template(), sigma: ti.f32):
 
 @ti.kernel
 def compute_normals(p: ti.template()):
-    for i in range(p.n_fluid):
+    for i in range(p.nf[None]):
         n = ti.Vector([0.0, 0.0, 0.0])
         for k in range(p.grid.nb_count[i]):
             j = p.grid.nb[i, k]
-            if j < p.n_fluid:
+            if j < p.cap:
                 n += p.vol[j] / p.rho[j] * cubic_grad(p.x[i] - p.x[j], p.h)
         p.normal[i] = p.h * n
 
@@ -55,11 +55,11 @@ def add_akinci_surface_tension(p: ti.template(), sigma: ti.f32):
     coef = CALIBRATION_AKINCI * sigma / (p.rho0 * dx * dx)
     # 16 pi V0 C(r) peaks at 1 for h = 2 dx: one pair at the optimum carries sigma * dx
     cscale = 16.0 * math.pi * p.V0 * (p.h / (2.0 * dx)) ** 3
-    for i in range(p.n_fluid):
+    for i in range(p.nf[None]):
         acc = ti.Vector([0.0, 0.0, 0.0])
         for k in range(p.grid.nb_count[i]):
             j = p.grid.nb[i, k]
-            if j < p.n_fluid:
+            if j < p.cap:
                 xij = p.x[i] - p.x[j]
                 r = xij.norm()
                 kij = 2.0 / (p.rho[i] + p.rho[j])

@@ -21,7 +21,7 @@ def max_speed_and_acceleration(p: ti.template()) -> ti.types.vector(3, ti.f32):
     vmax = 0.0
     amax = 0.0
     bad = 0.0
-    for i in range(p.n_fluid):
+    for i in range(p.nf[None]):
         v2 = p.v[i].norm_sqr()
         a2 = p.a[i].norm_sqr()
         x2 = p.x[i].norm_sqr()

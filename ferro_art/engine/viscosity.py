@@ -11,14 +11,14 @@ from .kernels import cubic_grad
 
 @ti.kernel
 def add_viscosity(p: ti.template(), nu: ti.f32):
-    for i in range(p.n_fluid):
+    for i in range(p.nf[None]):
         acc = ti.Vector([0.0, 0.0, 0.0])
         for k in range(p.grid.nb_count[i]):
             j = p.grid.nb[i, k]
             xij = p.x[i] - p.x[j]
             vj = ti.Vector([0.0, 0.0, 0.0])
             rj = 1.0
-            if j < p.n_fluid:
+            if j < p.cap:
                 vj = p.v[j]
                 rj = p.rho[j]
             vij = p.v[i] - vj

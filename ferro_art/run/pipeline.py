@@ -43,7 +43,7 @@ class Pipeline:
         if render:
             from ..render.renderer import Renderer
 
-            self.renderer = Renderer(self.render_cfg, scene.container.size, self.sim.n,
+            self.renderer = Renderer(self.render_cfg, scene.container.size, self.sim.p.cap,
                                      particle_spacing=scene.particles.spacing, **self._look(scene))
         self.resets = 0
 
@@ -68,7 +68,8 @@ class Pipeline:
         return state_shape(s) + (("render", rshape),)
 
     def compatible(self, scene) -> bool:
-        return self.shape(scene) == self.shape()
+        """``scene`` fits: the same shape, and its fluid within the capacity."""
+        return self.shape(scene) == self.shape() and self.sim.compatible(scene)
 
     def reset(self, scene=None) -> None:
         """Back to t = 0 in place (fields, compiled kernels and the renderer are kept).

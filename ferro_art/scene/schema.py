@@ -119,6 +119,7 @@ SCHEMA = Section(
                 "spacing": Key("float", REQUIRED, "initial particle spacing", lo=1e-5, hi=1.0, unit="m"),
                 "jitter": Key("float", 0.0, "random initial displacement, in units of spacing", lo=0.0, hi=0.5),
                 "max_count": Key("int", 200_000, "refuse scenes with more fluid particles than this", lo=1, hi=10_000_000),
+                "capacity": Key("int", 0, "fluid particles the engine's fields are sized for (0 or less than the scene's count: that count); live: a reload or a show preset with up to this many particles (same container and spacing) reuses the compiled kernels instead of building", lo=0, hi=10_000_000),
             },
             "Particle discretisation.",
         ),

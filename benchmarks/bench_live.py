@@ -4,14 +4,15 @@ and an independent reader of the frames it streams.
     python benchmarks/bench_live.py [PRESET] [--steady 15] [--resets 100] [--switches 20] [--reloads 10]
                                     [--burst 20000] [--quick]
 
-The preset (default presets/live.toml) is copied with a second preset of another shape (one
-more layer of fluid, another magnet strength) into a temporary folder: that folder is the show.
+The preset (default presets/live.toml) is copied with two variants into a temporary folder, the
+show: b (1.25x the fluid, within the preset's particles.capacity, and another magnet strength:
+it shares a's fields) and c (a lower container: its own fields).
 The live process streams raw RGB to its stdout (`--stream -`); this script reads it frame by frame
 and stamps each frame as it arrives, so fps and stalls are what a receiver sees. Phases:
 
 1. steady: OSC moves magnet 0 every 0.37 s -> delivered fps, input-to-frame latency, realtime
    (simulated seconds per wall second, from /stats.json).
-2. resets (/ferro/reset every 0.25 s), switches (/ferro/preset A <-> B every 1 s), reloads (the
+2. resets (/ferro/reset every 0.25 s), switches (/ferro/preset b, c, a in turn every 1 s), reloads (the
    playing preset's file rewritten with a new magnet strength every 1.5 s).
    -> the worst 3-second window against the steady rate, the longest frame gap after each kind
    of event, resident memory before/after (VmRSS of the live process), builds (must stay at the
@@ -69,12 +70,18 @@ def make_show(preset: Path, folder: Path):
     text = preset.read_text()
     a = folder / "a.toml"
     a.write_text(text)
-    # B: another shape (one more layer of fluid) and another magnet strength
+    # B: more fluid (1.25x: within live.toml's particles.capacity, so it shares A's fields) and another
+    # magnet strength
     b_text = re.sub(r"^max = \[([^,]+), ([^,]+), ([^\]]+)\]", lambda m: f"max = [{m.group(1)}, {m.group(2)}, "
                     f"{float(m.group(3)) * 1.25:g}]", text, count=1, flags=re.M)
     b_text = set_strength(b_text, 1.5)
     assert b_text != text, "could not derive the second preset"
     (folder / "b.toml").write_text(b_text)
+    # C: another container (a lower lid): another shape, its own fields
+    c_text = re.sub(r"^size = \[([^,]+), ([^,]+), ([^\]]+)\]", lambda m: f"size = [{m.group(1)}, {m.group(2)}, "
+                    f"{float(m.group(3)) * 0.75:g}]", text, count=1, flags=re.M)
+    assert c_text != text, "could not derive the third preset"
+    (folder / "c.toml").write_text(c_text)
     return a
 
 
@@ -173,12 +180,12 @@ def main():
         c.send_message("/ferro/reset", [])
         events.append(("reset", time.monotonic()))
         time.sleep(0.25)
-    names = ["b", "a"]
+    names = ["b", "c", "a"]  # b shares a's fields (reset with b's values), c has its own
     for i in range(a.switches):
-        c.send_message("/ferro/preset", names[i % 2])
+        c.send_message("/ferro/preset", names[i % 3])
         events.append(("switch", time.monotonic()))
         time.sleep(1.0)
-    if a.switches % 2:  # back on a.toml for the reloads
+    if a.switches % 3:  # back on a.toml for the reloads
         c.send_message("/ferro/preset", "a")
         time.sleep(1.0)
     base = show_a.read_text()
@@ -201,6 +208,8 @@ def main():
                  [t_stress0 + 0.25 * i for i in range(int((t_stress1 - t_stress0 - win) / 0.25) + 1)]), default=0)
     print(f"stress: {ev.get('resets')} resets, {ev.get('switches')} switches, {ev.get('reloads')} reloads applied "
           f"(sent {a.resets}/{a.switches}/{a.reloads}); builds {ev.get('builds')} (at start {st0.get('events', {}).get('builds')})")
+    print(f"time to apply at the frame boundary (max): {ev.get('max_ms')} ms; a request waits at most one "
+          f"frame period for the boundary, and shows in the frame after it")
     print(f"worst {win:.0f}-s window: {worst} frames = {worst / (win * steady_fps) * 100:.0f} % of steady "
           f"({win * steady_fps:.1f}); overall {len(during) / (t_stress1 - t_stress0):.2f} fps")
 
@@ -221,19 +230,34 @@ def main():
     print(f"resident memory: {rss_before:.0f} MB before, {rss_after:.0f} MB after "
           f"({(rss_after / rss_before - 1) * 100:+.1f} %)")
 
-    # 2b. a reload of a new shape (more fluid): the one case that builds, on the loop's thread
+    def deeper(factor):
+        return re.sub(r"^max = \[([^,]+), ([^,]+), ([^\]]+)\]", lambda m: f"max = [{m.group(1)}, {m.group(2)}, "
+                      f"{float(m.group(3)) * factor:g}]", base, count=1, flags=re.M)
+
+    # 2b. a reload with 1.5x the fluid (within particles.capacity): the same fields, no build
     builds0 = stats().get("events", {}).get("builds")
     time.sleep(1.1)
     t_req = time.monotonic()
-    show_a.write_text(re.sub(r"^max = \[([^,]+), ([^,]+), ([^\]]+)\]", lambda m: f"max = [{m.group(1)}, {m.group(2)}, "
-                             f"{float(m.group(3)) * 1.5:g}]", base, count=1, flags=re.M))
+    show_a.write_text(deeper(1.5))
+    time.sleep(2.5)
+    fr = [s for s in stamps if s >= t_req]
+    gaps = [b - a_ for a_, b in zip(fr, fr[1:])]
+    st = stats()
+    print(f"reload with 1.5x the fluid (within the capacity): builds {st.get('events', {}).get('builds')} "
+          f"(before {builds0}), longest frame gap {max(gaps, default=float('nan')) * 1e3:.0f} ms")
+
+    # 2c. a reload past the capacity (4x the fluid): a new shape, the one case that builds, on the loop's thread
+    builds0 = stats().get("events", {}).get("builds")
+    time.sleep(1.1)
+    t_req = time.monotonic()
+    show_a.write_text(deeper(4.0))
     while stats().get("events", {}).get("builds") == builds0 and time.monotonic() - t_req < 300:
         time.sleep(0.2)
     time.sleep(2.0)
     ev = stats().get("events", {})
     fr = [s for s in stamps if s >= t_req]
     gaps = [b - a_ for a_, b in zip(fr, fr[1:])]
-    print(f"reload of a new shape: built in {ev.get('build_seconds', [None])[-1]} s on the loop's thread; "
+    print(f"reload past the capacity (a new shape): built in {ev.get('build_seconds', [None])[-1]} s on the loop's thread; "
           f"longest frame gap {max(gaps, default=float('nan')) * 1e3:.0f} ms")
 
     # 3. burst

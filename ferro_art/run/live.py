@@ -7,6 +7,7 @@ frame budget: when the CPU can not keep up, fewer substeps run (slow motion) rat
 frames. Sinks are non-blocking (latest frame wins, drops counted). Only what the scene and the
 flags ask for is started: no [inputs.osc] and no --osc -> no OSC server; no audio -> no decoder.
 """
+import collections
 import json
 import logging
 import os
@@ -149,7 +150,11 @@ class LiveLoop:
         self.stats_file = stats_file
         self.frame = 0
         self.state = "compiling"
-        self.events: list = []  # (kind, name, frame, ms): resets, switches, reloads (the benchmark reads them)
+        # resets, switches, reloads: counts and worst ms per kind, and the last few (bounded: a show
+        # of thousands of resets keeps flat memory)
+        self.events = collections.deque(maxlen=32)
+        self.event_counts = {"reset": 0, "switch": 0, "reload": 0}
+        self.event_max_ms = {"reset": None, "switch": None, "reload": None}
         self.osc = None
         self._osc_arg = osc
         self.audio_in = None
@@ -242,7 +247,7 @@ class LiveLoop:
             self.audio_in.set_mapping_from_scene(scene)
         ms = (time.perf_counter() - t0) * 1e3
         if reason is not None:
-            self.events.append({"kind": reason, "preset": name, "frame": self.frame, "ms": round(ms, 2)})
+            self._event(reason, name, ms)
             log.info("%s: %s in %.1f ms", reason, name, ms)
 
     def _start_osc(self):
@@ -289,8 +294,7 @@ class LiveLoop:
             self.pipe.reset()
             if self.audio is not None:
                 self.audio.start_clock()
-            self.events.append({"kind": "reset", "preset": self.preset_path.stem, "frame": self.frame,
-                                "ms": round((time.perf_counter() - t0) * 1e3, 2)})
+            self._event("reset", self.preset_path.stem, (time.perf_counter() - t0) * 1e3)
         scene = self.watcher.poll()
         if scene is not None:
             try:
@@ -439,9 +443,15 @@ class LiveLoop:
             "sinks": [],
         }
 
+    def _event(self, kind, name, ms):
+        self.events.append({"kind": kind, "preset": name, "frame": self.frame, "ms": round(ms, 2)})
+        self.event_counts[kind] += 1
+        worst = self.event_max_ms[kind]
+        self.event_max_ms[kind] = round(ms, 2) if worst is None else max(worst, round(ms, 2))
+
     def _events(self):
-        count = lambda kind: sum(1 for e in self.events if e["kind"] == kind)  # noqa: E731
-        return {"resets": count("reset"), "switches": count("switch"), "reloads": count("reload"),
+        c = self.event_counts
+        return {"resets": c["reset"], "switches": c["switch"], "reloads": c["reload"], "max_ms": dict(self.event_max_ms),
                 "builds": self.show.builds, "build_seconds": [round(b, 2) for b in self.show.build_seconds],
                 "last": self.events[-1] if self.events else None}
 

@@ -1,6 +1,6 @@
 """All-pairs dipole product throughput: Taichi kernel vs vectorised numpy, and vs the fp32 FMA peak.
 
-    python benchmarks/bench_allpairs.py [--arch cpu|cuda|auto] [--sizes 4096 16384 40960]
+    python benchmarks/bench_allpairs.py [--arch cpu|cuda|auto] [--sizes 4096 16384 40960] [--tsv FILE]
 
 For each N: the Taichi product ``sum_{i != j} T(x_j - x_i) m_i`` (kernel alone, best of
 ``--repeats``; and the whole ``dipole_sum`` call with the numpy <-> field copies), next to the
@@ -99,6 +99,8 @@ def main():
     ap.add_argument("--sizes", type=int, nargs="+", default=[4096, 16384, 40960])
     ap.add_argument("--repeats", type=int, default=3, help="minimum repeats (best of)")
     ap.add_argument("--numpy-targets", type=int, default=1024, help="numpy subset size for N > 4096")
+    ap.add_argument("--tsv", default="", help="append bench/arch/N/stage/ms lines to this file "
+                    "(the Taichi product alone, and dipole_sum with its copies)")
     args = ap.parse_args()
 
     arch = backend.init(args.arch)
@@ -163,6 +165,10 @@ def main():
               f"{100*gflops/peak_theory:>7.1f}% "
               f"{np32*1e3:>10.0f}{est:5} {np64*1e3:>10.0f}{est:5} {np32/best_k:>7.1f} {np64/best_k:>7.1f} {err:>11.2e}")
         rows.append((n, best_k, np32, np64))
+        if args.tsv:
+            with open(args.tsv, "a") as f:
+                f.write(f"allpairs\t{arch}\t{n}\tproduct kernel\t{best_k * 1e3:.4f}\n")
+                f.write(f"allpairs\t{arch}\t{n}\tdipole_sum + copies\t{best_c * 1e3:.4f}\n")
     if arch == "cpu":
         print(f"\ntargets: >= 40x numpy (float32 column is the stricter one) and >= 30 % of the "
               f"theoretical fp32 FMA peak ({peak_theory:.0f} GFLOP/s)")

@@ -1,12 +1,18 @@
 """Renderer benchmark: ms per stage (surface splat + blur, spikes, march + shade) per frame.
 
     python benchmarks/bench_render.py [--arch cpu|cuda] [--frames 3] [--png DIR]
+                                      [--n N ...] [--res WxH ...] [--tsv FILE]
 
 Scenes (the brief): a 0.05 m cube container with a pool 0.05 x 0.05 x 0.009 m of particles on
 a lattice of spacing 1.5 mm (6534 particles) or 0.9 mm (31360 particles); without field, and
 with the field of a point dipole (m = 1 A m^2, 12 mm below the floor's centre) giving a crown of
 spikes. Resolutions 640x360 and 1280x720, render.grid 96, AA on. Each number is the minimum over
 the timed frames (after one warm-up frame that also compiles), with ti.sync() between stages.
+
+``--n N`` replaces the two spacings by a pool of about N particles each (the lattice of the
+0.05 m square nearest to N, depth near 9 mm: 40960 is exactly 64 x 64 x 10 at 0.78 mm);
+``--res`` replaces the two resolutions; ``--tsv FILE`` appends one tab-separated line per stage:
+bench, arch, N, stage, ms (for benchmarks/gpu_check.sh).
 """
 import argparse
 import math
@@ -22,6 +28,28 @@ def pool(spacing, size=0.05, depth=0.009):
     return np.stack(np.meshgrid(g, g, gz, indexing="ij"), -1).reshape(-1, 3).astype(np.float32)
 
 
+def pool_of(n, size=0.05, depth=0.009):
+    """(spacing, depth) of a pool lattice with as close to n particles as can be, depth near `depth`."""
+    s0 = (size * size * depth / n) ** (1.0 / 3.0)
+    best = None
+    for nxy in range(max(1, round(size / s0) - 12), round(size / s0) + 13):
+        nz = max(1, round(n / (nxy * nxy)))
+        key = (abs(nxy * nxy * nz - n), abs(nz * size / nxy - depth))
+        if best is None or key < best[0]:
+            best = (key, nxy, nz)
+    _, nxy, nz = best
+    spacing = size / nxy
+    return spacing, nz * spacing
+
+
+def res_arg(v: str):
+    try:
+        w, h = (int(x) for x in v.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{v!r}: WxH, e.g. 1280x720") from None
+    return w, h
+
+
 def dipole_field(P, pos, m):
     r = P.astype(float) - pos
     d = np.linalg.norm(r, axis=1, keepdims=True)
@@ -34,7 +62,12 @@ def main():
     ap.add_argument("--arch", default="cpu")
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--png", default="")
+    ap.add_argument("--n", type=int, nargs="+", default=[], metavar="N",
+                    help="pools of about N particles (default: spacings 1.5 and 0.9 mm)")
+    ap.add_argument("--res", type=res_arg, nargs="+", default=[(640, 360), (1280, 720)], metavar="WxH")
+    ap.add_argument("--tsv", default="", help="append bench/arch/N/stage/ms lines to this file")
     args = ap.parse_args()
+    pools = [pool_of(n) for n in args.n] or [(0.0015, 0.009), (0.0009, 0.009)]
     from ferro_art.engine import backend
 
     arch = backend.init(args.arch)
@@ -45,10 +78,10 @@ def main():
                              wavelength_exponent=0.25, time_constant=0.15, hysteresis=0.1)
     print(f"arch {arch}; ms per frame (min of {args.frames})")
     print(f"{'particles':>9} {'size':>9} {'field':>6} {'surface':>8} {'spikes':>7} {'march':>7} {'readback':>8} {'total':>7} {'aa px':>6}")
-    for spacing in (0.0015, 0.0009):
-        P = pool(spacing)
+    for spacing, depth in pools:
+        P = pool(spacing, depth=depth)
         H = dipole_field(P, np.array([0.025, 0.025, -0.012]), np.array([0.0, 0.0, 1.0]))
-        for w, h in ((640, 360), (1280, 720)):
+        for w, h in args.res:
             cfg = SimpleNamespace(width=w, height=h, fps=30.0, grid=96, camera_position=None, camera_target=None,
                                   fov=40.0, light_direction=(-0.4, -0.6, 1.0), march_step=0.5, exposure=1.0)
             r = Renderer(cfg, (0.05, 0.05, 0.05), len(P), spikes, None, particle_spacing=spacing)
@@ -67,6 +100,10 @@ def main():
                 tag = "none" if field is None else "dipole"
                 print(f"{len(P):>9} {w:>4}x{h:<4} {tag:>6} {best['surface']:8.1f} {best['spikes']:7.1f} "
                       f"{best['march']:7.1f} {best['readback']:8.1f} {best['total']:7.1f} {r.last_aa_pixels:>6}")
+                if args.tsv:
+                    with open(args.tsv, "a") as f:
+                        for k in ("surface", "spikes", "march", "readback", "total"):
+                            f.write(f"render\t{arch}\t{len(P)}\t{w}x{h} {tag} {k}\t{best[k]:.4f}\n")
                 if args.png:
                     import imageio.v3 as iio
 

@@ -1,6 +1,10 @@
 """SPH step cost by stage at N = 4k, 16k and 40,960 particles on the current arch.
 
-    python benchmarks/bench_sph.py [--arch cpu|cuda|auto] [--steps 30]
+    python benchmarks/bench_sph.py [--arch cpu|cuda|auto] [--steps 30] [--sizes 4k 16k 40,960] [--tsv FILE]
+
+``--sizes`` takes the labels below or particle counts (4096, 16384, 40960 are the labelled pools;
+another count N gets a pool 4 layers deep, about N particles). ``--tsv FILE`` appends one
+tab-separated line per timing: bench, arch, N, stage, ms (for benchmarks/gpu_check.sh).
 
 A pool at rest-density spacing in the paper's box, settled for a few steps first (not timed).
 Prints ms per step for each stage (neighbours, density, divergence solve, forces, pressure solve,
@@ -32,14 +36,33 @@ def pool(n_side_xy: int, n_layers: int, dx=0.0015):
 SIZES = {"4k": (32, 4), "16k": (64, 4), "40,960": (64, 10)}
 
 
+def size_arg(v: str):
+    """A label of SIZES or a particle count -> (label, (n_side_xy, n_layers))."""
+    if v in SIZES:
+        return v, SIZES[v]
+    try:
+        n = int(v.replace(",", "").replace("_", ""))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{v!r}: one of {list(SIZES)} or a particle count") from None
+    for label, (nxy, nz) in SIZES.items():
+        if nxy * nxy * nz == n:
+            return label, (nxy, nz)
+    if n < 4:
+        raise argparse.ArgumentTypeError(f"{v!r}: at least 4 particles")
+    return str(n), (max(1, round((n / 4) ** 0.5)), 4)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--arch", default="auto")
     ap.add_argument("--steps", type=int, default=30)
+    ap.add_argument("--sizes", type=size_arg, nargs="+", default=list(SIZES.items()), metavar="SIZE",
+                    help=f"labels {list(SIZES)} or particle counts (default: all three)")
+    ap.add_argument("--tsv", default="", help="append bench/arch/N/stage/ms lines to this file")
     a = ap.parse_args()
     arch = backend.init(a.arch)
     rows = []
-    for label, (nxy, nz) in SIZES.items():
+    for label, (nxy, nz) in a.sizes:
         sim = Simulation(pool(nxy, nz), arch=arch)
         for _ in range(5):
             sim.step()  # compile + settle
@@ -57,7 +80,15 @@ def main():
     print(f"{'N':>8} " + " ".join(f"{s[:14]:>14}" for s in stages) + f" {'total ms':>9} {'iters':>6} {'vs 4k':>6}")
     for label, n, total, per, it in rows:
         print(f"{n:>8} " + " ".join(f"{per[s]:>14.2f}" for s in stages) + f" {total:>9.2f} {it:>6.1f} {total / rows[0][2]:>6.2f}")
+    if a.tsv:
+        with open(a.tsv, "a") as f:
+            for label, n, total, per, it in rows:
+                for s in stages:
+                    f.write(f"sph\t{arch}\t{n}\t{s}\t{per[s]:.4f}\n")
+                f.write(f"sph\t{arch}\t{n}\tstep total\t{total:.4f}\n")
     ns = np.array([r[1] for r in rows], float)
+    if len(set(ns)) < 2:
+        return
     ts = np.array([r[2] for r in rows])
     k = np.polyfit(np.log(ns), np.log(ts), 1)[0]
     print(f"scaling exponent (ms per step ~ N^k): k = {k:.2f}")

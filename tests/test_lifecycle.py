@@ -124,3 +124,14 @@ def test_capacity_leaves_the_results_unchanged():
         for _ in range(5):
             sim.step()
     assert np.array_equal(a.positions(), b.positions()) and np.array_equal(a.velocities()[: a.n], b.velocities()[: a.n])
+
+
+def test_stats_are_plain_json():
+    # a float32 from a kernel reduction in the stats once stopped a live show (json.dump raised)
+    import json
+
+    from ferro_art.run.live import _plain
+
+    st = _plain({"dt_ms": np.float32(1.5), "n": np.int64(3), "v": (np.float64(0.25), [np.float32(2.0)])})
+    assert json.loads(json.dumps(st)) == {"dt_ms": 1.5, "n": 3, "v": [0.25, [2.0]]}
+    assert type(st["dt_ms"]) is float and type(st["n"]) is int

@@ -226,6 +226,7 @@ class Simulation:
         vmax, amax, bad = max_speed_and_acceleration(p)
         if bad > 0:
             raise SimulationError(f"t = {self.time:.5f} s, step {self.steps}: {int(bad)} particles have NaN/Inf state; stopping")
+        vmax, amax = float(vmax), float(amax)  # Python floats: dt and time stay float64, never float32
         dt, st.dt_limit = choose_dt(s.solver, s.material, self.h, p.spacing, vmax, amax, self.sound_speed)
         if max_dt is not None and max_dt < dt:
             dt, st.dt_limit = max_dt, "frame"

@@ -81,6 +81,17 @@ class PresetWatcher:
         return scene
 
 
+def _plain(v):
+    """A copy of ``v`` with numpy scalars and tuples turned into JSON's own types."""
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple, collections.deque)):
+        return [_plain(x) for x in v]
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
 def show_presets(main: Path, show=None) -> list[Path]:
     """The presets of a show: the main one first, then ``show`` (paths) or, by default, every
     other ``*.toml`` in the main preset's folder (what /ferro/preset NAME may switch to)."""
@@ -483,7 +494,7 @@ class LiveLoop:
                 "unconverged_solves": mag.unconverged,
                 "reason": mag.last_info.get("reason", ""),
             },
-            "dt_ms": round(self.pipe.sim.stats.dt * 1e3, 3),
+            "dt_ms": round(float(self.pipe.sim.stats.dt) * 1e3, 3),
             "dt_limit": self.pipe.sim.stats.dt_limit,
             "show": self.show.names(),
             "events": self._events(),
@@ -493,7 +504,9 @@ class LiveLoop:
         return st
 
     def _publish(self, quiet=False):
-        st = self.stats
+        # numpy scalars (a float32 dt from a kernel's reduction) become plain numbers: the stats are
+        # JSON for every reader, and a stats line must never stop the show
+        self.stats = st = _plain(self.stats)
         st["state"] = self.state
         if not quiet:
             ms = st["ms"]

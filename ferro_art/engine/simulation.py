@@ -153,21 +153,30 @@ class Simulation:
             self.magnetics.configure(s)
         self.forces = self._force_stages(s.material)
 
-    def _initial_state(self, xf):
-        """Particles at their start positions, at rest; every warm start and counter cleared."""
+    def _initial_state(self, xf=None):
+        """Particles at their start positions, at rest; every warm start and counter cleared.
+
+        ``xf``: the fluid's start positions of a (new) scene; None: the last ones again, with the
+        boundary volumes calibrated for them (a plain reset: ~1 ms instead of ~10)."""
         p = self.p
-        self.n = len(xf)
-        p.set_count(self.n)
-        unused = np.zeros((p.cap - self.n, 3), np.float32)  # slots past the count: never read
-        p.x.from_numpy(np.concatenate([xf, unused, self._xb]))
-        p.vol.fill(p.V0)
+        if xf is not None:
+            self.n = len(xf)
+            p.set_count(self.n)
+            unused = np.zeros((p.cap - self.n, 3), np.float32)  # slots past the count: never read
+            self._x0 = np.concatenate([xf, unused, self._xb])
+            p.x.from_numpy(self._x0)
+            p.vol.fill(p.V0)
+            p.neighbours()
+            boundary_volumes(p)
+            self.boundary_gamma = calibrate_boundary(p, xf, self.size)
+            self._vol0 = p.vol.to_numpy()
+        else:
+            p.x.from_numpy(self._x0)
+            p.vol.from_numpy(self._vol0)
         p.v.fill(0.0)
         p.a.fill(0.0)
         p.k.fill(0.0)  # DFSPH warm starts
         p.kv.fill(0.0)
-        p.neighbours()
-        boundary_volumes(p)
-        self.boundary_gamma = calibrate_boundary(p, xf, self.size)
         if self.magnetics is not None:
             self.magnetics.reset()
         self.overrides: dict = {}
@@ -196,7 +205,7 @@ class Simulation:
                     f"{n} fluid particles > capacity {self.capacity}"
                 raise ValueError("scene does not fit this Simulation's fields (shape): " + why)
             self._configure(scene)
-        self._initial_state(fluid_positions(self.scene))
+        self._initial_state(fluid_positions(scene) if scene is not None else None)
         self.resets += 1
 
     # ---- one step -------------------------------------------------------------------------

@@ -176,10 +176,12 @@ def main():
 
     # 2. resets, switches, reloads
     t_stress0 = time.monotonic()
+    phases = {"resets": [time.monotonic(), None]}
     for _ in range(a.resets):
         c.send_message("/ferro/reset", [])
         events.append(("reset", time.monotonic()))
         time.sleep(0.25)
+    phases["resets"][1] = phases.setdefault("switches", [time.monotonic(), None])[0]
     names = ["b", "c", "a"]  # b shares a's fields (reset with b's values), c has its own
     for i in range(a.switches):
         c.send_message("/ferro/preset", names[i % 3])
@@ -188,6 +190,7 @@ def main():
     if a.switches % 3:  # back on a.toml for the reloads
         c.send_message("/ferro/preset", "a")
         time.sleep(1.0)
+    phases["switches"][1] = phases.setdefault("reloads", [time.monotonic(), None])[0]
     base = show_a.read_text()
     for i in range(a.reloads):
         s = 0.3 + 0.045 * i  # never the preset's own 0.5: each write is a change
@@ -197,6 +200,7 @@ def main():
         events.append(("reload", time.monotonic()))
         time.sleep(1.5)
     t_stress1 = time.monotonic()
+    phases["reloads"][1] = t_stress1
     time.sleep(1.0)
     rss_after = rss_mb(proc.pid)
     st = stats()
@@ -208,6 +212,12 @@ def main():
                  [t_stress0 + 0.25 * i for i in range(int((t_stress1 - t_stress0 - win) / 0.25) + 1)]), default=0)
     print(f"stress: {ev.get('resets')} resets, {ev.get('switches')} switches, {ev.get('reloads')} reloads applied "
           f"(sent {a.resets}/{a.switches}/{a.reloads}); builds {ev.get('builds')} (at start {st0.get('events', {}).get('builds')})")
+    for name, (pa, pb) in phases.items():
+        fr = [s for s in stamps if pa <= s <= pb]
+        w = min((sum(1 for s in fr if t <= s < t + win) for t in
+                 [pa + 0.25 * i for i in range(int((pb - pa - win) / 0.25) + 1)]), default=0)
+        print(f"  {name}: worst {win:.0f}-s window {w} frames = {w / (win * steady_fps) * 100:.0f} % of steady; "
+              f"{len(fr) / (pb - pa):.2f} fps over the phase")
     print(f"time to apply at the frame boundary (max): {ev.get('max_ms')} ms; a request waits at most one "
           f"frame period for the boundary, and shows in the frame after it")
     print(f"worst {win:.0f}-s window: {worst} frames = {worst / (win * steady_fps) * 100:.0f} % of steady "

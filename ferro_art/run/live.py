@@ -28,9 +28,10 @@ log = logging.getLogger("ferro_art.live")
 
 # The simulation may use what the rest of the frame (spikes, render, upscale, sinks: measured, a
 # running mean) leaves of the frame period, less a margin for jitter, and never less than SIM_SHARE.
-# (A fixed 40 % left ~10 ms of every 67 ms frame unused on the live preset.)
-SIM_SHARE = 0.4
-FRAME_MARGIN = 0.15
+# (A fixed 40 % left ~10 ms of every 67 ms frame unused on the live preset; a 15 % margin left too
+# little room for the frame after a reset, whose solves start cold: 71-82 % in the worst 3 s of resets.)
+SIM_SHARE = 0.15  # the least share (one step always runs): a slow render must not push frames late
+FRAME_MARGIN = 0.2
 
 
 def parse_hostport(text: str, default_host="127.0.0.1"):
@@ -386,7 +387,9 @@ class LiveLoop:
                     p.sim.set_overrides(self._overrides(time.monotonic() - t_start))
                     p.sim.magnetics.update_field(p.sim.magnet_states())
 
-            budget = max(SIM_SHARE * period, (1.0 - FRAME_MARGIN) * period - other_s)
+            # what this frame already spent (a reset, a switch, a reload) comes off the sim's share
+            spent = time.perf_counter() - frame_t0
+            budget = max(SIM_SHARE * period, (1.0 - FRAME_MARGIN) * period - other_s) - spent
             img, info = pipe.frame(self._overrides(now - t_start), 0.0 if paused else period, period,
                                    budget_s=budget, before_render=refresh)
             window["steps"] += info.steps

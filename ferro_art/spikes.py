@@ -4,7 +4,7 @@ Pure numpy closed forms (no Taichi here); the renderer's Taichi kernels
 (``ferro_art/render/spike_grid.py``, ``ferro_art/render/raymarch.py``) evaluate the same
 formulas and are tested against these twins.
 
-Physics (NOTES section 1.7 and 3, Cowley & Rosensweig 1967):
+Physics (docs/physics.md §7-9, Cowley & Rosensweig 1967):
 
 * critical wavenumber of a deep layer ``k_c = sqrt(d_rho g / sigma)``, ``lambda_c = 2 pi / k_c``;
 * critical magnetization (paper eq. 16 with gamma = r0 = 1 + chi, a linear fluid)
@@ -23,7 +23,7 @@ eq.-15 coefficient is ``C0 / H = beta * lambda_c / (R * Hc)`` with ``R`` the raw
 Volume: the displacement applied to the surface is ``height * (S - <S>)`` where ``S`` is the
 shaped planform in [0, 1] and ``<S>`` its mean over one lattice period, so the mean
 displacement over the spiked region is zero (the paper's mapping does not conserve volume,
-NOTES 1.11).
+docs/physics.md §9.3).
 """
 from __future__ import annotations
 
@@ -43,7 +43,7 @@ SQUARE_MIN, SQUARE_MAX = -2.0, 2.0
 
 # --------------------------------------------------------------------------- onset
 def critical_wavenumber(d_rho: float, g: float, sigma: float) -> float:
-    """k_c = sqrt(d_rho g / sigma) in 1/m (capillary wavenumber; NOTES section 3)."""
+    """k_c = sqrt(d_rho g / sigma) in 1/m (capillary wavenumber; docs/physics.md §7.1)."""
     return math.sqrt(d_rho * g / sigma)
 
 
@@ -53,7 +53,7 @@ def critical_wavelength(d_rho: float, g: float, sigma: float) -> float:
 
 
 def critical_magnetization(rho_fluid: float, rho_outer: float, g: float, sigma: float, chi: float) -> float:
-    """Mc in A/m from eq. 16 with gamma = r0 = 1 + chi (NOTES section 1.7 / 3).
+    """Mc in A/m from eq. 16 with gamma = r0 = 1 + chi (docs/physics.md §7.1).
 
     Mc^2 = (2 / mu0) (1 + 1 / r0) sqrt((rho_fluid - rho_outer) g sigma).
     """
@@ -67,7 +67,7 @@ def critical_magnetization(rho_fluid: float, rho_outer: float, g: float, sigma: 
 def critical_field(rho_fluid: float, rho_outer: float, g: float, sigma: float, chi: float) -> float:
     """Applied field at onset Hc in A/m (flat layer, normal field: Hc = Mc (1 + chi) / chi).
 
-    Equal to sqrt(2 (1+chi)(2+chi) sqrt(d_rho g sigma) / (chi^2 mu0)) (NOTES section 3).
+    Equal to sqrt(2 (1+chi)(2+chi) sqrt(d_rho g sigma) / (chi^2 mu0)) (docs/physics.md §7.1).
     """
     if chi <= 0.0:
         return math.inf
@@ -162,8 +162,8 @@ def profile_max_slope(sharpness: float = 1.5, samples: int = 1024) -> float:
 def square_weight(M_over_Mc, square_above: float, pattern: str = "auto", band: float = 0.15):
     """Weight of the square pattern (0: hexagons, 1: squares).
 
-    auto: hexagons at onset, squares at high field (NOTES section 3); the switch is blended over
-    +-band (relative) around ``square_above`` so no seam appears where the field crosses it.
+    auto: hexagons at onset, squares at high field (docs/physics.md §8.5); the switch is blended
+    over +-band (relative) around ``square_above`` so no seam appears where the field crosses it.
     """
     if pattern == "hexagonal":
         return np.zeros_like(np.asarray(M_over_Mc, dtype=float))
@@ -251,7 +251,7 @@ def eq15_coefficient(beta: float, lambda_c: float, Hc: float, pattern: str = "he
 def hysteresis_on(on, M, Mc: float, hysteresis: float):
     """Switch rule: on above Mc, off below (1 - hysteresis) Mc, unchanged in between.
 
-    The Rosensweig onset is a hysteretic jump to finite-amplitude hexagons (NOTES section 3).
+    The Rosensweig onset is a hysteretic jump to finite-amplitude hexagons (docs/physics.md §8.6).
     """
     on = np.asarray(on, dtype=bool)
     M = np.asarray(M, dtype=float)

@@ -103,10 +103,12 @@ def test_show_resets_switches_and_reloads_without_a_build(tmp_path):
         for _ in range(20):
             c.send_message("/ferro/reset", [])
             time.sleep(0.1)
-        for name in ["b", "c", "b", "a"]:
+        # requests that arrive within one frame coalesce (the last one wins, as for a fader), so
+        # each switch is sent once the one before it shows in the stats
+        for k, name in enumerate(["b", "c", "b", "a"], start=1):
             c.send_message("/ferro/preset", name)
-            time.sleep(0.4)
-        wait(lambda: stats()["events"]["switches"] == 4, 30, "4 switches")
+            wait(lambda k=k: stats()["events"]["switches"] == k, 30, f"switch {k} ({name})")
+            assert stats()["preset"].endswith(f"{name}.toml")
         for v in (0.3, 0.7):
             time.sleep(1.1)  # the watcher compares mtime_ns and size; a new second and a new value
             (tmp_path / "a.toml").write_text(with_strength(base, v))

@@ -87,14 +87,16 @@ def test_sphere_of_particles_is_demagnetized(sphere, chi):
 
 @pytest.mark.parametrize("chi,m_over_h0", [(0.5, 0.4289), (1.0, 0.7520), (2.0, 1.2078)])
 def test_sphere_matches_the_notes_independent_values(sphere, chi, m_over_h0):
-    # NOTES 2 quotes <M>/H0 on this same 1791-particle lattice sphere, computed independently
-    # with a self-term (4 digits given): agree to the rounding (+-1e-4, plus 1e-4 for the tol)
+    # docs/physics.md §5.4 quotes <M>/H0 on this same 1791-particle lattice sphere, computed
+    # independently with a self-term (4 digits given): agree to the rounding (+-1e-4, plus 1e-4
+    # for the tol)
     h = magnetics.solve_magnetization(sphere, V, chi, H0)
     assert chi * h[:, 2].mean() / H0[2] == pytest.approx(m_over_h0, abs=2e-4)
 
 
 def test_fixed_point_fails_at_chi5_where_krylov_converges(sphere):
-    # NOTES 2: the fixed-point spectral radius passes 1 near chi ~ 2.5 (Clausius-Mossotti form)
+    # docs/physics.md §5.5: the fixed-point spectral radius passes 1 near chi ~ 2.5
+    # (Clausius-Mossotti form)
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
         h, info = magnetics.solve_magnetization(sphere, V, 5.0, H0, method="fixed_point", max_iter=100, return_info=True)

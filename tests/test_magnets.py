@@ -76,8 +76,9 @@ def test_gradient_matches_finite_differences_and_is_curl_and_div_free(state):
 
 
 def test_bar_on_axis_ratio_to_dipole_matches_notes():
-    # NOTES 1.4: on the axis the two-charge field exceeds the dipole by 1/(1 - L^2/(4 z^2))^2
-    # (+78 % at z = L, +14 % at 2L, +2 % at 5L); an exact identity, so tolerance 1e-9
+    # docs/physics.md §4.3: on the axis the two-charge field exceeds the dipole by
+    # 1/(1 - L^2/(4 z^2))^2 (+78 % at z = L, +14 % at 2L, +2 % at 5L); an exact identity, so
+    # tolerance 1e-9
     q, L = 5.0, 0.02
     for zl, pct in ((1.0, 0.78), (2.0, 0.14), (5.0, 0.02)):
         x = np.array([[0.0, 0.0, zl * L]])

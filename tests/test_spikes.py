@@ -6,7 +6,7 @@ import pytest
 
 from ferro_art import spikes as sp
 
-# NOTES section 3: water-based fluid rho 1200, sigma 0.025, chi 1 (air above)
+# docs/physics.md §7.2: water-based fluid rho 1200, sigma 0.025, chi 1 (air above)
 RHO, RHO_AIR, SIGMA, CHI, G = 1200.0, 1.2, 0.025, 1.0, 9.81
 
 
@@ -107,12 +107,12 @@ def test_critical_values_match_notes():
     lam = sp.critical_wavelength(d_rho, G, SIGMA)
     Mc = sp.critical_magnetization(RHO, RHO_AIR, G, SIGMA, CHI)
     Hc = sp.critical_field(RHO, RHO_AIR, G, SIGMA, CHI)
-    # NOTES: lambda_c 9.2 mm, Mc 6.4 kA/m, applied B about 16 mT (rounded to 2 digits there)
+    # docs/physics.md §7.2: lambda_c 9.2 mm, Mc 6.4 kA/m, applied B about 16 mT (2 digits there)
     assert lam == pytest.approx(9.2e-3, rel=0.01)
     assert Mc == pytest.approx(6.4e3, rel=0.01)
     assert sp.MU0 * Hc == pytest.approx(16e-3, rel=0.02)
     assert sp.critical_wavenumber(d_rho, G, SIGMA) == pytest.approx(2 * math.pi / lam, rel=1e-12)
-    # the applied-field closed form of NOTES section 3 (with d_rho)
+    # the applied-field closed form of docs/physics.md §7.1 (with d_rho)
     Hc2 = 2 * (1 + CHI) * (2 + CHI) * math.sqrt(d_rho * G * SIGMA) / (CHI**2 * sp.MU0)
     assert Hc == pytest.approx(math.sqrt(Hc2), rel=1e-12)
     # the flat-layer relation M = chi H0 / (1 + chi) at onset

@@ -2,7 +2,8 @@
 
 For a linear fluid (M = chi H) with curl-free H the Kelvin force density is
     f = mu0 (M . grad) H = grad(phi),  phi = mu0 chi |H|^2 / 2,
-which points toward the stronger field (the printed minus sign of eq. 10 is wrong; NOTES 2).
+which points toward the stronger field (the printed minus sign of eq. 10 is wrong;
+docs/physics.md §6.1).
 The gradient is taken by SPH in the *difference* form
     grad phi_i = sum_j V_j / rho_j (phi_j - phi_i) grad W_ij,
 which vanishes for a constant phi even where the neighbourhood is cut by the free surface.

@@ -1,4 +1,4 @@
-"""Particle magnetization by the all-pairs dipole sum (paper eq. 6, with the fixes of NOTES section 2).
+"""Particle magnetization by the all-pairs dipole sum (paper eq. 6, with the fixes of docs/physics.md §5).
 
 The model
 ---------
@@ -11,7 +11,8 @@ It satisfies
     H_j = H_ext(x_j) + sum_{i != j} T(x_j - x_i) m_i  -  M_j / 3                     (*)
 
 * ``T(r) = (3 r^ r^T - I) / (4 pi r^3)`` is the dipole tensor (the standard discrete form of
-  eq. 6; the paper's extra ``grad(chi H)`` term of eq. 7-8 is not part of it, NOTES 2).
+  eq. 6; the paper's extra ``grad(chi H)`` term of eq. 7-8 is not part of it,
+  docs/physics.md §5.3).
 * ``-M_j/3`` is the self (cavity / demagnetization) term: the field a uniformly magnetized
   sphere produces inside itself. Without it a sphere of particles in a uniform field H0 ends
   up with ``M = chi H0`` instead of the exact ``3 chi H0 / (3 + chi)``. Equivalently the

@@ -4,7 +4,8 @@ Three magnet models, each as a pure numpy closed form (vectorised over points, f
 and as a Taichi ``ti.func`` twin inside :class:`MagnetSet` (float32) that the SPH kernels call:
 
 * ``dipole``: point dipole, paper eq. (5) in SI form ``H = (3 (m.r^) r^ - m) / (4 pi r^3)``
-  (the paper divides by mu; in SI the field of a moment m [A m^2] has no mu, NOTES section 2).
+  (the paper divides by mu; in SI the field of a moment m [A m^2] has no mu,
+  docs/physics.md §4.1).
 * ``bar``: the paper's bar magnet (eq. 4): magnetic charges +q_m at the north pole
   ``position + direction L/2`` and -q_m at the south pole; a charge q_m [A m] gives
   ``H = q_m r / (4 pi r^3)``. Its far field is the dipole of moment ``q_m L direction``.

@@ -3,8 +3,8 @@
 SI mapping (one documented place): both models are scaled so that one neighbour pair at one
 spacing dx carries a line tension sigma * dx, i.e. an acceleration of order sigma / (rho0 dx^2).
 - paper (eq. 3): F_i = k sum_j x_ij/|x_ij|^2 with x_ij = x_j - x_i; k = sigma dx^2, |x_ij| clamped
-  from below at 0.5 dx because the 1/r form is singular (NOTES 1.3). Purely attractive: it clumps
-  particles, and only the pressure solver stops it.
+  from below at 0.5 dx because the 1/r form is singular (docs/physics.md §3). Purely attractive:
+  it clumps particles, and only the pressure solver stops it.
 - akinci2013: cohesion with the spline C(r) (repulsive at short range, attractive out to h) plus a
   curvature term -(n_i - n_j) that minimises the area; K_ij = 2 rho0 / (rho_i + rho_j) corrects for
   particle deficiency at the surface. Better behaved: no clumping, no clamp needed.

@@ -4,7 +4,8 @@ Table 1 is in unstated simulation units. Our reading, and where we depart:
 - length unit = 1 mm: particle radius 0.5 -> spacing 1 mm; support radius 1.3 -> 1.3 mm (we use
   2 spacings, see engine/kernels.py); 40,960 particles = a 64 x 64 x 10 mm pool in a 64 mm cube.
 - dt 0.00075 -> max_dt = 0.00075 s (our step is adaptive below it).
-- g 9.8 -> 9.8 m/s^2 (so the length unit can not really be mm: the paper mixes units; NOTES 2).
+- g 9.8 -> 9.8 m/s^2 (so the length unit can not really be mm: the paper mixes units;
+  docs/physics.md §11).
 - particle mass 0.016: with 1 mm spacing it would be 16 g/cm^3, so mass is not taken; rest
   density 1200 kg/m^3 (water-based ferrofluid) instead.
 - viscosity 0.12 -> 0.12 mm^2/s = 1.2e-7 m^2/s kinematic.

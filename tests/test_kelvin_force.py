@@ -2,8 +2,9 @@
 
 A flat pool in a uniform vertical applied field H0 has, by the closed form, a uniform inner
 field H0 / (1 + chi) (flat layer, normal field), hence grad(mu0 chi |H|^2 / 2) = 0 in the bulk:
-no body force. The symmetric form of eq. 12 still produces a large force at the free surface
-(the surface artefact of dipole SPH); the difference form we use should not.
+no body force. A sum of phi (eq. 12's phi_j, or its symmetric variant phi_i + phi_j, measured here)
+still produces a large force at the free surface (the surface artefact of dipole SPH); the
+difference form we use should not.
 """
 import numpy as np
 import pytest

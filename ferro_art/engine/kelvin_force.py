@@ -7,9 +7,10 @@ docs/physics.md §6.1).
 The gradient is taken by SPH in the *difference* form
     grad phi_i = sum_j V_j / rho_j (phi_j - phi_i) grad W_ij,
 which vanishes for a constant phi even where the neighbourhood is cut by the free surface.
-The symmetric form (phi_i + phi_j) of eq. 12 does not: at the surface it leaves a spurious force normal
-to the surface proportional to phi itself, the surface artefact of dipole SPH (Shao, Huang, Michels 2022);
-tests/test_kelvin_force.py measures both. Near the magnet the field is steep; the acceleration
+Eq. 12's plain sum (phi_j alone) and its symmetric variant (phi_i + phi_j) do not: at the surface they
+leave a spurious force normal to the surface proportional to phi itself, the surface artefact of
+dipole SPH (Shao, Huang, Michels 2022; docs/physics.md §6.3); tests/test_kelvin_force.py measures the
+symmetric variant against the difference form. Near the magnet the field is steep; the acceleration
 is capped at `kelvin_force_max` g so one step can not fling particles through the wall.
 """
 import taichi as ti
@@ -30,7 +31,7 @@ def add_kelvin_force(p: ti.template(), H: ti.template(), chi: ti.f32, a_max: ti.
                 phi_j = 0.5 * MU0 * chi * H[j].norm_sqr()
                 w = p.vol[j] / p.rho[j] * cubic_grad(p.x[i] - p.x[j], p.h)
                 if symmetric:
-                    g += (phi_i + phi_j) * w  # eq. 12's symmetric form: spurious normal force at the surface
+                    g += (phi_i + phi_j) * w  # symmetric variant of eq. 12's sum: spurious normal force at the surface
                 else:
                     g += (phi_j - phi_i) * w
         acc = g / (p.rho0 * p.rho[i])

@@ -143,3 +143,49 @@ def test_show_resets_switches_and_reloads_without_a_build(tmp_path):
     log = b"".join(err).decode()
     assert proc.returncode == 0, log[-2000:]
     assert "Traceback" not in log, log[-3000:]
+
+
+def test_switching_between_audio_and_silent_presets_decodes_once(tmp_path):
+    # in-process: a show of an audio-reactive preset and a silent one of the same shape. The track
+    # is decoded once when the show is prepared; a switch neither decodes again nor builds, and a
+    # switch to a preset whose track is gone is refused while the show plays on.
+    import wave
+
+    import numpy as np
+
+    from ferro_art.run.live import LiveLoop
+
+    rate = 16000
+    t = np.arange(int(rate * 2.0)) / rate
+    pcm = (0.5 * np.sin(2 * np.pi * 220 * t) * 32767).astype("<i2")
+    with wave.open(str(tmp_path / "tone.wav"), "wb") as w:
+        w.setnchannels(1), w.setsampwidth(2), w.setframerate(rate), w.writeframes(pcm.tobytes())
+    text = (ROOT / "tests" / "data" / "audio_live.toml").read_text()
+    text = re.sub(r"^# no `file`.*$", 'file = "tone.wav"', text, count=1, flags=re.M)
+    assert 'file = "tone.wav"' in text
+    text += "\n[render]\nwidth = 96\nheight = 64\n"
+    (tmp_path / "loud.toml").write_text(text)
+    silent = text[: text.index("\n[inputs.audio]\n")] + "\n[render]\nwidth = 96\nheight = 64\n"
+    (tmp_path / "silent.toml").write_text(silent)
+    (tmp_path / "gone.toml").write_text(text.replace('file = "tone.wav"', 'file = "gone.wav"'))
+    loop = LiveLoop(tmp_path / "loud.toml", arch="cpu", frames=2,
+                    show=[tmp_path / "silent.toml"])
+    try:
+        loop.run()
+        driver = loop.audio
+        assert driver is not None and loop.show.builds == 1
+        loop.controls.request_preset("silent")
+        loop.max_frames += 2
+        loop.run()
+        assert loop.audio is None and loop.preset_path.name == "silent.toml"
+        loop.controls.request_preset("loud")
+        loop.max_frames += 2
+        loop.run()
+        assert loop.audio is driver and loop.show.builds == 1  # the same decoded track, no build
+        (tmp_path / "tone.wav").rename(tmp_path / "moved.wav")
+        loop.controls.request_preset("gone")  # not in the show: loaded now, its file is missing
+        loop.max_frames += 2
+        loop.run()
+        assert loop.preset_path.name == "loud.toml" and loop.frame == loop.max_frames
+    finally:
+        loop.close()

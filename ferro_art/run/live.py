@@ -171,6 +171,7 @@ class LiveLoop:
         self._osc_arg = osc
         self.audio_in = None
         self.audio = None
+        self._audio_cache: dict = {}
         self.pipe = None
         self.sinks = []
         self.preview = None
@@ -235,6 +236,13 @@ class LiveLoop:
             self.stats["preparing"] = path.name
             self._publish(quiet=True)
             builds = self.show.builds
+            try:
+                self._audio_driver(scene)  # the track decoded now, not at the switch
+            except Exception as e:  # noqa: BLE001 - a preset whose track can not be had is left out
+                log.error("show: %s left out: %s", path.name, e)
+                if k == 0:
+                    raise
+                continue
             self.show.add(path, scene)
             log.warning("show: %s ready (%s, %.1f s)", path.name,
                         "built" if self.show.builds > builds else "shares a prepared pipeline", time.perf_counter() - t0)
@@ -244,23 +252,35 @@ class LiveLoop:
     def _play(self, name, scene, reason, path=None):
         """Make ``scene`` the one that plays, from t = 0, on a prepared pipeline (reset in place)."""
         t0 = time.perf_counter()
+        audio = self._audio_driver(scene)  # first: if the track can not be had, nothing has changed
         pipe = self.show.pipeline_for(scene, prefer=self.pipe)
         pipe.reset(scene)
         self.pipe, self.scene = pipe, scene
         if path is not None:
             self.preset_path = Path(path)
-        self.audio = None
-        if scene.inputs is not None and scene.inputs.audio is not None and self.audio_in is None:
-            from ..io.audio import AudioDriver
-
-            self.audio = AudioDriver(scene.inputs.audio, self.fps)  # decodes the track (cached by the OS)
-            self.audio.start_clock()
+        self.audio = audio
+        if audio is not None:
+            audio.start_clock()
         if self.audio_in is not None:
             self.audio_in.set_mapping_from_scene(scene)
         ms = (time.perf_counter() - t0) * 1e3
         if reason is not None:
             self._event(reason, name, ms)
             log.info("%s: %s in %.1f ms", reason, name, ms)
+
+    def _audio_driver(self, scene):
+        """The decoded track of ``scene``'s [inputs.audio] (None without one, or with --audio-in);
+        decoded once per track and setting and kept for the show, so a switch does not decode."""
+        if scene.inputs is None or scene.inputs.audio is None or self.audio_in is not None:
+            return None
+        key = scene.inputs.audio
+        if key not in self._audio_cache:
+            from ..io.audio import AudioDriver
+
+            if len(self._audio_cache) >= 16:  # bounded: many reloads with new settings keep flat memory
+                self._audio_cache.pop(next(iter(self._audio_cache)))
+            self._audio_cache[key] = AudioDriver(scene.inputs.audio, self.fps)
+        return self._audio_cache[key]
 
     def _start_osc(self):
         spec = self._osc_arg
@@ -338,7 +358,10 @@ class LiveLoop:
         if self._out_size(scene) != self.out_size:
             log.error("preset %r has another frame size; the streams keep one size", name)
             return
-        self._play(stem, scene, "switch", path=path)
+        try:
+            self._play(stem, scene, "switch", path=path)
+        except Exception as e:  # noqa: BLE001 - a preset that can not play must not end the show
+            log.error("preset %r could not play, keeping %s: %s", name, self.preset_path.stem, e)
         self.watcher = PresetWatcher(path)
 
     def _upscale(self, img):

@@ -187,5 +187,6 @@ def test_switching_between_audio_and_silent_presets_decodes_once(tmp_path):
         loop.max_frames += 2
         loop.run()
         assert loop.preset_path.name == "loud.toml" and loop.frame == loop.max_frames
+        assert loop.watcher.path.name == "loud.toml"  # a refused switch leaves the reloads on the playing file
     finally:
         loop.close()

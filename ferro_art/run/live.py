@@ -256,8 +256,9 @@ class LiveLoop:
         pipe = self.show.pipeline_for(scene, prefer=self.pipe)
         pipe.reset(scene)
         self.pipe, self.scene = pipe, scene
-        if path is not None:
+        if path is not None:  # a switch: from now on the new preset's file is the one hot-reloaded
             self.preset_path = Path(path)
+            self.watcher = PresetWatcher(path)
         self.audio = audio
         if audio is not None:
             audio.start_clock()
@@ -362,7 +363,6 @@ class LiveLoop:
             self._play(stem, scene, "switch", path=path)
         except Exception as e:  # noqa: BLE001 - a preset that can not play must not end the show
             log.error("preset %r could not play, keeping %s: %s", name, self.preset_path.stem, e)
-        self.watcher = PresetWatcher(path)
 
     def _upscale(self, img):
         w, h = self.out_size

@@ -39,6 +39,9 @@ def test_strong_magnet_below_raises_the_fluid_above_it():
     assert H.shape == (sim.n, 3) and np.isfinite(H).all()
     # the field points along the dipole (up) above it
     assert np.median(H[:, 2]) > 0
+    # the Kelvin force presses the pool onto the floor: the walls' pressure holds it, the clamp
+    # behind them catches at most 1 % in any step (measured: none)
+    assert sim.clamped_worst <= 0.01 * sim.n, sim.clamped_worst
 
 
 def test_no_magnet_no_force():
@@ -59,6 +62,8 @@ def test_magnet_touching_the_wall_with_chi_10_stays_finite():
     x = sim.positions()
     assert (x >= 0).all() and (x <= 0.03).all()
     assert np.isfinite(sim.magnetic_field()).all()
+    # up to 200 g of Kelvin force (the default cap) into the floor: the clamp catches a few (measured 8 of 675)
+    assert sim.clamped_worst <= 0.03 * sim.n, sim.clamped_worst
 
 
 def test_scene_without_magnets_never_imports_magnetics():

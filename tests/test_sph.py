@@ -110,6 +110,11 @@ def test_dam_break_contained_finite_and_no_energy_gain(pressure):
         worst = max(worst, sim.kinetic_energy() - released)
         assert sim.kinetic_energy() <= released + 1e-3 * pe0
     assert sim.positions()[:, 0].max() > 0.05, "the column did not collapse"
+    # the walls hold by pressure: the clamp behind them catches at most 1 % in any step (DFSPH,
+    # measured 0.2 %); WCSPH takes the plain wall image (walls.py) and its impact on the far wall
+    # pushes more particles into the clamp's margin (measured 2.8 %)
+    bound = 0.01 if pressure == "dfsph" else 0.05
+    assert sim.clamped_worst <= bound * sim.n, (sim.clamped_worst, sim.n)
 
 
 def test_same_preset_and_seed_give_identical_runs():

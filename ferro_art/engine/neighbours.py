@@ -5,7 +5,7 @@ cells around it. Steps: count particles per cell, exclusive prefix sum (a serial
 parallel prefix sum runs only on CUDA/Vulkan), scatter, then sort each cell's short list by
 particle index so that every later sum runs in the same order on every run (determinism on a
 multi-threaded CPU, where atomic ranks come in any order). Finally each fluid particle stores its
-neighbour list (fluid and boundary) once per step; all solver passes reuse it.
+neighbour list once per step; all solver passes reuse it. The walls are not particles (walls.py).
 """
 
 import numpy as np
@@ -41,17 +41,11 @@ class NeighbourGrid:
     def cell_index(self, c):
         return (c[0] * self.dims[1] + c[1]) * self.dims[2] + c[2]
 
-    @ti.func
-    def slot(self, k, nf, cap):
-        """The k-th particle in the grid: fluid slots [0, nf), then the boundary from slot cap on."""
-        return k if k < nf else cap + (k - nf)
-
     @ti.kernel
-    def _count(self, x: ti.template(), nf: ti.i32, cap: ti.i32, m: ti.i32):
+    def _count(self, x: ti.template(), m: ti.i32):
         for c in range(self.n_cells):
             self.cell_count[c] = 0
-        for k in range(m):
-            i = self.slot(k, nf, cap)
+        for i in range(m):
             c = self.cell_index(self.cell_coord(x[i]))
             self.cell_of[i] = c
             self.rank[i] = ti.atomic_add(self.cell_count[c], 1)
@@ -63,9 +57,8 @@ class NeighbourGrid:
             self.cell_start[c + 1] = self.cell_start[c] + self.cell_count[c]
 
     @ti.kernel
-    def _scatter(self, nf: ti.i32, cap: ti.i32, m: ti.i32):
-        for k in range(m):
-            i = self.slot(k, nf, cap)
+    def _scatter(self, m: ti.i32):
+        for i in range(m):
             self.sorted[self.cell_start[self.cell_of[i]] + self.rank[i]] = i
         # insertion sort inside each cell: the lists are short (~10), and a fixed order makes sums reproducible
         for c in range(self.n_cells):
@@ -98,11 +91,9 @@ class NeighbourGrid:
                                 self.overflow[None] += 1
             self.nb_count[i] = cnt
 
-    def build(self, x, n_fluid: int, cap: int, n_boundary: int):
-        """Rebuild the grid over the fluid x[0:n_fluid] and the boundary x[cap:cap+n_boundary], and
-        the neighbour lists of the fluid."""
-        m = n_fluid + n_boundary
-        self._count(x, n_fluid, cap, m)
+    def build(self, x, n_fluid: int):
+        """Rebuild the grid over the fluid x[0:n_fluid] and its neighbour lists."""
+        self._count(x, n_fluid)
         self._prefix_sum()
-        self._scatter(n_fluid, cap, m)
+        self._scatter(n_fluid)
         self._lists(x, n_fluid)

@@ -1,8 +1,8 @@
 """The particle state: one place declares every per-particle attribute.
 
 Fields are sized for a *capacity* of fluid particles: fluid particles are indices [0, count) of
-the slots [0, cap), static boundary particles are [cap, n_total). ``cap`` is a compile-time
-constant of the kernels (the index that tells fluid from boundary); ``count`` is a runtime value
+the slots [0, cap). The container's walls are a density map (walls.py), not particles. ``cap`` is a
+compile-time constant of the kernels; ``count`` is a runtime value
 (``nf[None]`` in the kernels), so a scene with fewer fluid particles -- a live reload that
 changed the fluid blocks, another preset of the show -- runs in the same fields with the same
 compiled kernels. Slots [count, cap) are never read: every loop runs to count and the
@@ -13,32 +13,32 @@ Densities are stored as the ratio rho / rho0 (O(1) numbers in f32); volumes in m
 import taichi as ti
 
 from .neighbours import NeighbourGrid
+from .walls import Walls
 
 
 @ti.data_oriented
 class Particles:
-    def __init__(self, capacity: int, n_boundary: int, spacing: float, h: float, rest_density: float, grid_lo, grid_hi):
+    def __init__(self, capacity: int, spacing: float, h: float, rest_density: float, size, pad: float, steep_walls: bool = True):
         self.cap = int(capacity)
-        self.n_boundary = int(n_boundary)
-        self.n_total = self.cap + self.n_boundary
         self.spacing = float(spacing)
         self.h = float(h)
         self.rho0 = float(rest_density)
         self.V0 = float(spacing) ** 3  # fluid particle volume at rest
-        n, nf = self.n_total, self.cap
+        n = nf = self.cap
         vec = lambda m: ti.Vector.field(3, ti.f32, m)  # noqa: E731
         self.nf = ti.field(ti.i32, ())  # fluid particles in use (<= cap)
         self.x = vec(n)  # position [m]
         self.v = vec(nf)  # velocity [m/s]
         self.a = vec(nf)  # non-pressure acceleration [m/s^2]
-        self.vol = ti.field(ti.f32, n)  # volume [m^3] (boundary: Akinci 2012 psi / rho0)
+        self.vol = ti.field(ti.f32, n)  # volume [m^3]
         self.rho = ti.field(ti.f32, nf)  # density / rho0
         self.factor = ti.field(ti.f32, nf)  # DFSPH factor a_i [m^2]
         self.k = ti.field(ti.f32, nf)  # density-solve pressure / rho0 [m^2/s^2], warm-started
         self.kv = ti.field(ti.f32, nf)  # divergence-solve pressure / rho0, warm-started
         self.s = ti.field(ti.f32, nf)  # solver residual scratch
         self.normal = vec(nf)  # Akinci 2013 surface normal (scaled by h)
-        self.grid = NeighbourGrid(grid_lo, grid_hi, h, n, nf)
+        self.walls = Walls(size, h, spacing, steep_walls)  # the box [0, size]
+        self.grid = NeighbourGrid([-pad] * 3, [float(c) + pad for c in size], h, n, nf)
         self.count = 0
 
     def set_count(self, n: int) -> None:
@@ -53,4 +53,4 @@ class Particles:
         return self.count
 
     def neighbours(self):
-        self.grid.build(self.x, self.count, self.cap, self.n_boundary)
+        self.grid.build(self.x, self.count)

@@ -1,12 +1,12 @@
 """Divergence-free SPH (Bender & Koschier 2015/2017), in the density-ratio form.
 
-Two Jacobi-style solves share one factor a_i = 1 / (|sum_j V_j grad W_ij|^2 + sum_j |V_j grad W_ij|^2):
+Two Jacobi-style solves share one factor a_i = 1 / (|g_i|^2 + sum_j |V_j grad W_ij|^2), with
+g_i = sum_j V_j grad W_ij + grad rho_w (the walls' map, walls.py):
 - the divergence solve makes D(rho)/Dt = 0 (stable, few iterations),
 - the density solve makes the predicted density rho + dt D(rho)/Dt = rho0 (a far compressed
   particle: at most MAX_DECOMPRESSION lower than now, per step).
 Their per-particle stiffness k (pressure / rho0, in m^2/s^2) corrects velocities with
-dv_i = -dt sum_j V_j (k_i + k_j) grad W_ij (boundary j: k_j = 0, so the Jacobi step stays consistent
-with the factor a_i).
+dv_i = -dt (sum_j V_j (k_i + k_j) grad W_ij + k_i grad rho_w), consistent with the factor a_i.
 Both are warm-started from the previous step; k is clamped at 0 (no tension from pressure), so
 pressure read-out = rho0 * k (the hydrostatic test checks it against rho g z).
 
@@ -30,48 +30,50 @@ RELAX = 0.5
 # (mean compression 0.4 / 0.04 after 50 steps), 0.3 and 0.5 still burst (0.5-0.8 m/s); 0.2 decompressed
 # in ~10 steps at 0.35 m/s. Ordinary errors (~1e-3) are far below it: normal scenes solve as before.
 MAX_DECOMPRESSION = 0.2
+WALL_NEIGHBOURS = 60.0  # neighbours per unit of wall density (9 / 0.15, see compute_factor)
 
 
 @ti.kernel
-def compute_factor(p: ti.template(), gw: ti.template()):
+def compute_factor(p: ti.template(), gw: ti.template(), gb: ti.template(), nb_eff: ti.template()):
     """a_i, and V_j grad W_ij of every neighbour pair, kept in gw for the step: positions do not move
     during the two solves, so each of their ~15 passes reads the gradient instead of recomputing it
     (measured: the solves took ~40 % less time on the live preset)."""
     for i in range(p.nf[None]):
-        gsum = ti.Vector([0.0, 0.0, 0.0])
+        rho_wall, g_wall = p.walls.density_and_gradient(p.x[i])  # the walls' sums over their image
+        gb[i] = g_wall
+        # the walls count as the neighbours their image would give: a particle resting on the floor
+        # misses 9 of its ~27 (one layer) and reads rho_w = 0.15 there
+        nb_eff[i] = p.grid.nb_count[i] + WALL_NEIGHBOURS * rho_wall
+        gsum = g_wall
         g2 = 0.0
         for k in range(p.grid.nb_count[i]):
             j = p.grid.nb[i, k]
             g = p.vol[j] * cubic_grad(p.x[i] - p.x[j], p.h)
             gw[i, k] = g
             gsum += g
-            if j < p.cap:
-                g2 += g.norm_sqr()
+            g2 += g.norm_sqr()
         d = gsum.norm_sqr() + g2
         # too few neighbours (spray): no pressure, as in SPlisHSPlasH
-        p.factor[i] = 1.0 / d if d > 1e-6 / (p.h * p.h) and p.grid.nb_count[i] >= 8 else 0.0
+        p.factor[i] = 1.0 / d if d > 1e-6 / (p.h * p.h) and nb_eff[i] >= 8 else 0.0
 
 
 @ti.func
-def density_rate(p: ti.template(), gw: ti.template(), i):
-    """D(rho/rho0)/Dt = sum_j V_j (v_i - v_j) . grad W_ij  (boundary velocity 0)."""
-    d = 0.0
+def density_rate(p: ti.template(), gw: ti.template(), gb: ti.template(), i):
+    """D(rho/rho0)/Dt = sum_j V_j (v_i - v_j) . grad W_ij + v_i . grad rho_w  (walls at rest)."""
+    d = p.v[i].dot(gb[i])
     for k in range(p.grid.nb_count[i]):
         j = p.grid.nb[i, k]
-        vj = ti.Vector([0.0, 0.0, 0.0])
-        if j < p.cap:
-            vj = p.v[j]
-        d += (p.v[i] - vj).dot(gw[i, k])
+        d += (p.v[i] - p.v[j]).dot(gw[i, k])
     return d
 
 
 @ti.kernel
-def _divergence_residual(p: ti.template(), gw: ti.template(), dt: ti.f32) -> ti.i64:
+def _divergence_residual(p: ti.template(), gw: ti.template(), gb: ti.template(), nb_eff: ti.template(), dt: ti.f32) -> ti.i64:
     """s_i = D(rho/rho0)/Dt (signed, so the warm-started k can relax); error = mean compression * dt."""
     total = ti.i64(0)
     for i in range(p.nf[None]):
-        d = density_rate(p, gw, i)
-        if p.rho[i] < 1.0 - 1e-3 or p.grid.nb_count[i] < 20:
+        d = density_rate(p, gw, gb, i)
+        if p.rho[i] < 1.0 - 1e-3 or nb_eff[i] < 20:
             d = -1e30  # free surface / spray: no divergence pressure (k -> 0 in _update_k)
         else:
             total += ti.cast(ti.max(d, 0.0) * dt * FIXED, ti.i64)
@@ -80,10 +82,10 @@ def _divergence_residual(p: ti.template(), gw: ti.template(), dt: ti.f32) -> ti.
 
 
 @ti.kernel
-def _density_residual(p: ti.template(), gw: ti.template(), dt: ti.f32) -> ti.i64:
+def _density_residual(p: ti.template(), gw: ti.template(), gb: ti.template(), nb_eff: ti.template(), dt: ti.f32) -> ti.i64:
     total = ti.i64(0)
     for i in range(p.nf[None]):
-        pred = p.rho[i] + dt * density_rate(p, gw, i)
+        pred = p.rho[i] + dt * density_rate(p, gw, gb, i)
         target = ti.max(1.0, p.rho[i] - MAX_DECOMPRESSION)  # rest density unless far compressed
         p.s[i] = pred - target
         total += ti.cast(ti.max(pred - target, 0.0) * FIXED, ti.i64)
@@ -103,15 +105,12 @@ def _update_k(p: ti.template(), kf: ti.template(), dt: ti.f32, scale: ti.f32):
 
 
 @ti.kernel
-def _apply(p: ti.template(), gw: ti.template(), inc: ti.template(), dv_out: ti.template(), dt: ti.f32):
+def _apply(p: ti.template(), gw: ti.template(), gb: ti.template(), inc: ti.template(), dv_out: ti.template(), dt: ti.f32):
     for i in range(p.nf[None]):
-        dv = ti.Vector([0.0, 0.0, 0.0])
+        dv = -inc[i] * gb[i]  # the walls: the particle's own pressure
         for k in range(p.grid.nb_count[i]):
             j = p.grid.nb[i, k]
-            kj = 0.0  # boundary: only i's own pressure acts (matches the boundary term of the density rate)
-            if j < p.cap:
-                kj = inc[j]
-            dv -= (inc[i] + kj) * gw[i, k]
+            dv -= (inc[i] + inc[j]) * gw[i, k]
         dv_out[i] = dv  # Jacobi: all increments from the old velocities, then applied at once
     for i in range(p.nf[None]):
         p.v[i] += dt * dv_out[i]
@@ -133,24 +132,26 @@ class DFSPH:
         self.inc = ti.field(ti.f32, p.cap)
         self.dv = ti.Vector.field(3, ti.f32, p.cap)
         self.gw = ti.Vector.field(3, ti.f32, (p.cap, MAX_NEIGHBOURS))  # V_j grad W_ij per neighbour slot
+        self.gb = ti.Vector.field(3, ti.f32, p.cap)  # the walls' grad rho_w per particle
+        self.nb_eff = ti.field(ti.f32, p.cap)  # neighbours, the walls' image counted
         self.last = {"density_iterations": 0, "divergence_iterations": 0, "density_error": 0.0}
 
     def compute_factor(self):
-        compute_factor(self.p, self.gw)
+        compute_factor(self.p, self.gw, self.gb, self.nb_eff)
 
     def _solve(self, kf, residual, dt, tol, scale):
         p, n = self.p, self.p.n_fluid
         # warm start: apply last step's pressure first (Bender & Koschier 2017, section 4.3)
         _copy(kf, self.inc, n)
-        _apply(p, self.gw, self.inc, self.dv, dt)
+        _apply(p, self.gw, self.gb, self.inc, self.dv, dt)
         it, err = 0, 0.0
         while True:
-            err = residual(p, self.gw, dt) / FIXED / n
+            err = residual(p, self.gw, self.gb, self.nb_eff, dt) / FIXED / n
             if (it >= self.cfg.min_iterations and err <= tol) or it >= self.cfg.max_iterations:
                 break
             _update_k(p, kf, dt, scale)
             _copy(p.s, self.inc, n)
-            _apply(p, self.gw, self.inc, self.dv, dt)
+            _apply(p, self.gw, self.gb, self.inc, self.dv, dt)
             it += 1
         return it, err
 

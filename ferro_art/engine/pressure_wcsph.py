@@ -15,11 +15,9 @@ def add_pressure_acceleration(p: ti.template(), c2: ti.f32):
         p.k[i] = ti.max(c2 / 7.0 * (p.rho[i] ** 7 - 1.0), 0.0)
     for i in range(p.nf[None]):
         ai = p.k[i] / (p.rho[i] * p.rho[i])
-        acc = ti.Vector([0.0, 0.0, 0.0])
+        acc = -ai * p.walls.density_and_gradient(p.x[i])[1]  # walls: p_i / rho_i^2 grad rho_w
         for k in range(p.grid.nb_count[i]):
             j = p.grid.nb[i, k]
-            aj = 0.0  # boundary: p_i / rho_i^2 once (Akinci 2012, eq. 10)
-            if j < p.cap:
-                aj = p.k[j] / (p.rho[j] * p.rho[j])
+            aj = p.k[j] / (p.rho[j] * p.rho[j])
             acc -= p.vol[j] * (ai + aj) * cubic_grad(p.x[i] - p.x[j], p.h)
         p.a[i] += acc

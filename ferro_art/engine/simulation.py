@@ -13,7 +13,7 @@ import taichi as ti
 from ..scene import count_fluid_particles, lattice_counts, load_preset
 from ..scene.animation import magnet_states
 from . import backend
-from .boundary import boundary_volumes, calibrate_boundary, enforce_container, wall_particles
+from .boundary import CLAMP_MARGIN, calibrate_boundary, enforce_container
 from .density import compute_density
 from .particles import Particles
 from .timestep import choose_dt, max_speed_and_acceleration
@@ -77,7 +77,7 @@ def state_shape(scene) -> tuple:
     """What the Taichi fields and compiled kernels of a Simulation depend on.
 
     Two scenes with the same shape share one Simulation if the fluid fits its capacity
-    (:func:`fluid_capacity`): the container (the boundary particles and the grid), the spacing and
+    (:func:`fluid_capacity`): the container (the walls and the grid), the spacing and
     rest density (compile-time constants of the SPH kernels), the pressure solver and the number
     of magnets (the magnetics fields). All other values (the fluid blocks up to the capacity,
     magnets, material constants but rho0, solver tolerances, seed) are set by reset().
@@ -114,15 +114,15 @@ class Simulation:
         self.size = np.asarray(s.container.size, np.float32)
         self.shape = state_shape(s)
         xf = fluid_positions(s)
-        xb = wall_particles(self.size, dx).astype(np.float32)
         self.n = len(xf)
         self.capacity = fluid_capacity(s)
         pad = self.h
         # every Taichi field of the scene is allocated here, once: reset() and a reload of a scene
         # of the same shape (state_shape) write into them, so the kernels compiled for these
         # fields are reused (a new field instance would compile every kernel again: ~2-20 s)
-        self.p = p = Particles(self.capacity, len(xb), dx, self.h, s.material.rest_density, -pad * np.ones(3), self.size + pad)
-        self._xb = xb
+        # DFSPH: the steepened wall map (walls.py); WCSPH, explicit, integrates the steep map with an
+        # energy error at impacts (measured: +5 % of the potential energy in a dam break) and takes the plain image
+        self.p = p = Particles(self.capacity, dx, self.h, s.material.rest_density, self.size, pad, steep_walls=s.solver.pressure == "dfsph")
         self.pressure = None
         if s.solver.pressure == "dfsph":
             from .pressure_dfsph import DFSPH
@@ -157,22 +157,20 @@ class Simulation:
         """Particles at their start positions, at rest; every warm start and counter cleared.
 
         ``xf``: the fluid's start positions of a (new) scene; None: the last ones again, with the
-        boundary volumes calibrated for them (a plain reset: ~1 ms instead of ~10)."""
+        walls calibrated for them (a plain reset: ~1 ms instead of ~10)."""
         p = self.p
         if xf is not None:
             self.n = len(xf)
             p.set_count(self.n)
             unused = np.zeros((p.cap - self.n, 3), np.float32)  # slots past the count: never read
-            self._x0 = np.concatenate([xf, unused, self._xb])
+            self._x0 = np.concatenate([xf, unused])
             p.x.from_numpy(self._x0)
             p.vol.fill(p.V0)
             p.neighbours()
-            boundary_volumes(p)
             self.boundary_gamma = calibrate_boundary(p, xf, self.size)
-            self._vol0 = p.vol.to_numpy()
         else:
             p.x.from_numpy(self._x0)
-            p.vol.from_numpy(self._vol0)
+            p.walls.gamma[None] = self.boundary_gamma
         p.v.fill(0.0)
         p.a.fill(0.0)
         p.k.fill(0.0)  # DFSPH warm starts
@@ -184,6 +182,7 @@ class Simulation:
         self.steps = 0
         self.dt = self.scene.solver.max_dt * 0.1
         self.stats = StepStats()
+        self.clamped_worst = 0  # most particles the container clamp caught in one step since the reset
         self.wall_seconds = 0.0
         self.timings: dict = {}
 
@@ -258,7 +257,8 @@ class Simulation:
             _kick(p, dt)
             self._lap("pressure_solve")
         _drift(p, dt)
-        st.clamped = enforce_container(p, self.size_vec, 0.25 * p.spacing)
+        st.clamped = enforce_container(p, self.size_vec, CLAMP_MARGIN * p.spacing)  # the last line: counted
+        self.clamped_worst = max(self.clamped_worst, st.clamped)
         self._lap("integrate")
         st.dt, st.max_speed = dt, vmax
         self.dt = dt

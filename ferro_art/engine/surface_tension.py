@@ -31,10 +31,9 @@ def add_paper_surface_tension(p: ti.template(), sigma: ti.f32):
         acc = ti.Vector([0.0, 0.0, 0.0])
         for k in range(p.grid.nb_count[i]):
             j = p.grid.nb[i, k]
-            if j < p.cap:
-                xji = p.x[j] - p.x[i]
-                r = ti.max(xji.norm(), 0.5 * dx)
-                acc += xji / (r * r)
+            xji = p.x[j] - p.x[i]
+            r = ti.max(xji.norm(), 0.5 * dx)
+            acc += xji / (r * r)
         p.a[i] += coef * acc
 
 
@@ -44,8 +43,7 @@ def compute_normals(p: ti.template()):
         n = ti.Vector([0.0, 0.0, 0.0])
         for k in range(p.grid.nb_count[i]):
             j = p.grid.nb[i, k]
-            if j < p.cap:
-                n += p.vol[j] / p.rho[j] * cubic_grad(p.x[i] - p.x[j], p.h)
+            n += p.vol[j] / p.rho[j] * cubic_grad(p.x[i] - p.x[j], p.h)
         p.normal[i] = p.h * n
 
 
@@ -59,13 +57,12 @@ def add_akinci_surface_tension(p: ti.template(), sigma: ti.f32):
         acc = ti.Vector([0.0, 0.0, 0.0])
         for k in range(p.grid.nb_count[i]):
             j = p.grid.nb[i, k]
-            if j < p.cap:
-                xij = p.x[i] - p.x[j]
-                r = xij.norm()
-                kij = 2.0 / (p.rho[i] + p.rho[j])
-                f = ti.Vector([0.0, 0.0, 0.0])
-                if r > 1e-6 * dx:
-                    f -= cscale * cohesion(r, p.h) * xij / r
-                f -= p.normal[i] - p.normal[j]
-                acc += kij * f
+            xij = p.x[i] - p.x[j]
+            r = xij.norm()
+            kij = 2.0 / (p.rho[i] + p.rho[j])
+            f = ti.Vector([0.0, 0.0, 0.0])
+            if r > 1e-6 * dx:
+                f -= cscale * cohesion(r, p.h) * xij / r
+            f -= p.normal[i] - p.normal[j]
+            acc += kij * f
         p.a[i] += coef * acc

@@ -17,8 +17,9 @@ import taichi as ti
 
 from ferro_art.engine import backend
 from ferro_art.engine.density import compute_density
-from ferro_art.engine.simulation import Simulation, _clear_and_gravity, _drift, _kick
-from ferro_art.engine.boundary import enforce_container
+from ferro_art.engine.boundary import CLAMP_MARGIN, enforce_container
+from ferro_art.engine.integrate import clear_and_gravity, drift, kick
+from ferro_art.engine.simulation import Simulation
 from ferro_art.engine.surface_tension import add_akinci_surface_tension, compute_normals
 from ferro_art.engine.viscosity import add_viscosity
 
@@ -43,14 +44,14 @@ def plain_step(sim, dt):
     compute_density(p)
     sim.pressure.compute_factor()
     sim.pressure.divergence_solve(dt)
-    _clear_and_gravity(p, sim.gravity)
+    clear_and_gravity(p, sim.gravity)
     add_viscosity(p, sim.scene.material.viscosity)
     compute_normals(p)
     add_akinci_surface_tension(p, sim.scene.material.surface_tension)
-    _kick(p, dt)
+    kick(p, dt)
     sim.pressure.density_solve(dt)
-    _drift(p, dt)
-    enforce_container(p, ti.Vector(list(map(float, sim.size))), 0.25 * p.spacing)
+    drift(p, dt)
+    enforce_container(p, ti.Vector(list(map(float, sim.size))), CLAMP_MARGIN * p.spacing)
 
 
 def main():

@@ -15,6 +15,7 @@ makes them independent of thread order: same preset + seed -> the same iteration
 """
 import taichi as ti
 
+from .integrate import kick
 from .kernels import cubic_grad
 from .neighbours import MAX_NEIGHBOURS
 
@@ -124,17 +125,48 @@ def _copy(src: ti.template(), dst: ti.template(), n: ti.i32):
 
 @ti.data_oriented
 class DFSPH:
-    """Holds the scratch needed to apply increments; k fields live in Particles."""
+    """The pressure-solver interface (see Simulation.step); holds the scratch of the two solves
+    (their k fields, warm starts, live in Particles)."""
 
-    def __init__(self, p, cfg):
+    name = "dfsph"
+
+    def __init__(self, p, scene):
         self.p = p
-        self.cfg = cfg
+        self.configure(scene)
         self.inc = ti.field(ti.f32, p.cap)
         self.dv = ti.Vector.field(3, ti.f32, p.cap)
         self.gw = ti.Vector.field(3, ti.f32, (p.cap, MAX_NEIGHBOURS))  # V_j grad W_ij per neighbour slot
         self.gb = ti.Vector.field(3, ti.f32, p.cap)  # the walls' grad rho_w per particle
         self.nb_eff = ti.field(ti.f32, p.cap)  # neighbours, the walls' image counted
         self.last = {"density_iterations": 0, "divergence_iterations": 0, "density_error": 0.0}
+
+    def configure(self, scene):
+        self.cfg = scene.solver
+
+    def reset(self):
+        self.p.k.fill(0.0)  # the warm starts
+        self.p.kv.fill(0.0)
+
+    def before_forces(self, dt_prev):
+        """The factor a_i for this step's positions, then D rho / Dt = 0 with last step's dt."""
+        self.compute_factor()
+        self.divergence_solve(dt_prev)
+
+    def dt_limits(self, h, vmax):
+        return {}  # incompressible: no sound speed
+
+    def advance_velocities(self, dt):
+        """v += dt a (non-pressure forces), then the density solve: rho* = rho0."""
+        kick(self.p, dt)
+        self.density_solve(dt)
+
+    def stats(self):
+        return dict(self.last)
+
+    def pressure_ratio(self, n):
+        """Pressure / rho0 of the first n fluid particles: both solves act as pressure on the
+        velocities (Bender & Koschier 2017), so k + k_v."""
+        return self.p.k.to_numpy()[:n] + self.p.kv.to_numpy()[:n]
 
     def compute_factor(self):
         compute_factor(self.p, self.gw, self.gb, self.nb_eff)

@@ -1,5 +1,12 @@
 """Simulation: owns the particle fields; `step()` reads like the method, on one screen.
 
+The step only orchestrates models, each in its own module:
+- a pressure solver (pressure_dfsph.DFSPH, pressure_wcsph.WCSPH), with one interface:
+  ``configure(scene)``, ``reset()``, ``before_forces(dt_prev)`` (DFSPH: the divergence solve),
+  ``dt_limits(h, v_max)`` (WCSPH: its sound speed), ``advance_velocities(dt)`` (the kick of the
+  non-pressure forces and the pressure), ``stats()``, ``pressure_ratio(n)``;
+- named force stages (forces.py: viscosity, surface tension, magnetics), each returning its stats;
+- the container (walls.py's map inside the pressure terms, boundary.py's clamp behind it).
 The engine does no I/O. Magnetics (external field, all-pairs magnetization, Kelvin force) is
 imported and compiled only when the scene has magnets.
 """
@@ -15,6 +22,8 @@ from ..scene.animation import magnet_states
 from . import backend
 from .boundary import CLAMP_MARGIN, calibrate_boundary, enforce_container
 from .density import compute_density
+from .forces import force_stages
+from .integrate import clear_and_gravity, drift
 from .particles import Particles
 from .timestep import choose_dt, max_speed_and_acceleration
 
@@ -40,24 +49,6 @@ def fluid_positions(scene) -> np.ndarray:
         x = x + rng.uniform(-1, 1, x.shape) * scene.particles.jitter * dx
     size = np.asarray(scene.container.size)
     return np.clip(x, 0.25 * dx, size - 0.25 * dx).astype(np.float32)
-
-
-@ti.kernel
-def _clear_and_gravity(p: ti.template(), g: ti.types.vector(3, ti.f32)):
-    for i in range(p.nf[None]):
-        p.a[i] = g
-
-
-@ti.kernel
-def _kick(p: ti.template(), dt: ti.f32):
-    for i in range(p.nf[None]):
-        p.v[i] += dt * p.a[i]
-
-
-@ti.kernel
-def _drift(p: ti.template(), dt: ti.f32):
-    for i in range(p.nf[None]):
-        p.x[i] += dt * p.v[i]
 
 
 @dataclass
@@ -123,11 +114,11 @@ class Simulation:
         # DFSPH: the steepened wall map (walls.py); WCSPH, explicit, integrates the steep map with an
         # energy error at impacts (measured: +5 % of the potential energy in a dam break) and takes the plain image
         self.p = p = Particles(self.capacity, dx, self.h, s.material.rest_density, self.size, pad, steep_walls=s.solver.pressure == "dfsph")
-        self.pressure = None
         if s.solver.pressure == "dfsph":
-            from .pressure_dfsph import DFSPH
-
-            self.pressure = DFSPH(p, s.solver)
+            from .pressure_dfsph import DFSPH as Solver
+        else:
+            from .pressure_wcsph import WCSPH as Solver
+        self.pressure = Solver(p, s)
         self.magnetics = None
         if s.magnets:  # only a scene with magnets pays for magnetics (compile and run)
             from .magnetics_stage import MagneticsStage
@@ -143,15 +134,10 @@ class Simulation:
         """The scene's values (no field is allocated): forces, gravity, solver settings."""
         self.scene = s
         self.gravity = ti.Vector(list(s.solver.gravity))
-        g = float(np.linalg.norm(s.solver.gravity))
-        depth = max(b.max[2] - b.min[2] for b in s.fluid)
-        dx = self.p.spacing
-        self.sound_speed = s.solver.stiffness * np.sqrt(max(g, 1e-3) * max(depth, dx)) if s.solver.pressure == "wcsph" else 0.0
-        if self.pressure is not None:
-            self.pressure.cfg = s.solver
+        self.pressure.configure(s)
         if self.magnetics is not None:
             self.magnetics.configure(s)
-        self.forces = self._force_stages(s.material)
+        self.forces = force_stages(self, s.material)
 
     def _initial_state(self, xf=None):
         """Particles at their start positions, at rest; every warm start and counter cleared.
@@ -173,8 +159,7 @@ class Simulation:
             p.walls.gamma[None] = self.boundary_gamma
         p.v.fill(0.0)
         p.a.fill(0.0)
-        p.k.fill(0.0)  # DFSPH warm starts
-        p.kv.fill(0.0)
+        self.pressure.reset()
         if self.magnetics is not None:
             self.magnetics.reset()
         self.overrides: dict = {}
@@ -182,6 +167,7 @@ class Simulation:
         self.steps = 0
         self.dt = self.scene.solver.max_dt * 0.1
         self.stats = StepStats()
+        self.stage_stats: dict = {}  # each force stage's own stats of the last step, by name
         self.clamped_worst = 0  # most particles the container clamp caught in one step since the reset
         self.wall_seconds = 0.0
         self.timings: dict = {}
@@ -219,23 +205,40 @@ class Simulation:
     def step(self, max_dt=None) -> float:
         """Advance by one adaptive time step (at most ``max_dt``); return the dt taken."""
         t0 = self._t_lap = _time.perf_counter()
-        s, p, st = self.scene, self.p, self.stats
+        p = self.p
         p.neighbours()
         self._lap("neighbours")
         compute_density(p)
         self._lap("density")
-        if self.pressure is not None:
-            self.pressure.compute_factor()
-            self.pressure.divergence_solve(self.dt)  # D rho / Dt = 0 with last step's dt
-            self._lap("divergence_solve")
-        _clear_and_gravity(p, self.gravity)
-        self._non_pressure_forces()
+        self.pressure.before_forces(self.dt)
+        self._lap("divergence_solve")
+        clear_and_gravity(p, self.gravity)
+        for stage in self.forces:
+            out = stage.apply()
+            if out:
+                self.stage_stats[stage.name] = out
         self._lap("forces")
-        vmax, amax, bad = max_speed_and_acceleration(p)
+        dt = self._choose_dt(max_dt)
+        self.pressure.advance_velocities(dt)
+        self._lap("pressure_solve")
+        drift(p, dt)
+        self.stats.clamped = enforce_container(p, self.size_vec, CLAMP_MARGIN * p.spacing)  # the last line: counted
+        self.clamped_worst = max(self.clamped_worst, self.stats.clamped)
+        self._lap("integrate")
+        self._record(dt)
+        self.dt = dt
+        self.time += dt
+        self.steps += 1
+        self.wall_seconds += _time.perf_counter() - t0
+        return dt
+
+    def _choose_dt(self, max_dt):
+        s, st = self.scene, self.stats
+        vmax, amax, bad = max_speed_and_acceleration(self.p)
         if bad > 0:
             raise SimulationError(f"t = {self.time:.5f} s, step {self.steps}: {int(bad)} particles have NaN/Inf state; stopping")
         vmax, amax = float(vmax), float(amax)  # Python floats: dt and time stay float64, never float32
-        dt, st.dt_limit = choose_dt(s.solver, s.material, self.h, p.spacing, vmax, amax, self.sound_speed)
+        dt, st.dt_limit = choose_dt(s.solver, s.material, self.h, self.p.spacing, vmax, amax, self.pressure.dt_limits(self.h, vmax))
         if max_dt is not None and max_dt < dt:
             dt, st.dt_limit = max_dt, "frame"
         if dt < s.solver.min_dt and st.dt_limit != "frame":
@@ -243,52 +246,21 @@ class Simulation:
                 f"t = {self.time:.5f} s: time step {dt:.3g} s ({st.dt_limit} limit, v_max {vmax:.3g} m/s, "
                 f"a_max {amax:.3g} m/s^2) fell below solver.min_dt = {s.solver.min_dt:g} s; stopping"
             )
-        if self.pressure is not None:
-            _kick(p, dt)
-            self.pressure.density_solve(dt)  # rho* = rho0
-            self._lap("pressure_solve")
-            st.density_iterations = self.pressure.last["density_iterations"]
-            st.divergence_iterations = self.pressure.last["divergence_iterations"]
-            st.density_error = self.pressure.last["density_error"]
-        else:
-            from .pressure_wcsph import add_pressure_acceleration
-
-            add_pressure_acceleration(p, float(self.sound_speed**2))
-            _kick(p, dt)
-            self._lap("pressure_solve")
-        _drift(p, dt)
-        st.clamped = enforce_container(p, self.size_vec, CLAMP_MARGIN * p.spacing)  # the last line: counted
-        self.clamped_worst = max(self.clamped_worst, st.clamped)
-        self._lap("integrate")
-        st.dt, st.max_speed = dt, vmax
-        self.dt = dt
-        self.time += dt
-        self.steps += 1
-        self.wall_seconds += _time.perf_counter() - t0
+        st.max_speed = vmax
         return dt
 
-    def _force_stages(self, m):
-        """The non-pressure forces this scene needs, chosen (and imported) once."""
-        p, stages = self.p, []
-        if m.viscosity > 0:
-            from .viscosity import add_viscosity
-
-            stages.append(lambda: add_viscosity(p, m.viscosity))
-        if m.surface_tension > 0 and m.surface_tension_model == "akinci2013":
-            from .surface_tension import add_akinci_surface_tension, compute_normals
-
-            stages += [lambda: compute_normals(p), lambda: add_akinci_surface_tension(p, m.surface_tension)]
-        elif m.surface_tension > 0 and m.surface_tension_model == "paper":
-            from .surface_tension import add_paper_surface_tension
-
-            stages.append(lambda: add_paper_surface_tension(p, m.surface_tension))
-        return stages
-
-    def _non_pressure_forces(self):
-        for stage in self.forces:
-            stage()
-        if self.magnetics is not None:
-            self.magnetics.add_forces(magnet_states(self.scene.magnets, self.time, self.overrides))
+    def _record(self, dt):
+        """The step stats, from what the models report."""
+        st = self.stats
+        st.dt = dt
+        ps = self.pressure.stats()
+        st.density_iterations = int(ps.get("density_iterations", 0))
+        st.divergence_iterations = int(ps.get("divergence_iterations", 0))
+        st.density_error = float(ps.get("density_error", 0.0))
+        mag = self.stage_stats.get("magnetics")
+        if mag:
+            st.magnetization_iterations = int(mag.get("iterations", 0))
+            st.magnetization_converged = bool(mag.get("converged", True))
 
     def advance(self, seconds: float) -> int:
         """Step until ``seconds`` more of simulated time have passed (the last step is shortened)."""
@@ -313,10 +285,7 @@ class Simulation:
     def pressures(self) -> np.ndarray:
         """Pressure in Pa. DFSPH: rho0 (k + k_v), both solves act as pressure on the velocities
         (Bender & Koschier 2017); WCSPH: the Tait pressure."""
-        k = self.p.k.to_numpy()[: self.n]
-        if self.pressure is not None:
-            k = k + self.p.kv.to_numpy()[: self.n]
-        return k * self.p.rho0
+        return self.pressure.pressure_ratio(self.n) * self.p.rho0
 
     def magnetic_field(self):
         """H at the fluid particles (A/m), or None for a scene without magnets."""

@@ -33,9 +33,10 @@ def max_speed_and_acceleration(p: ti.template()) -> ti.types.vector(3, ti.f32):
     return ti.Vector([vmax, amax, bad])
 
 
-def choose_dt(solver, material, h, dx, vmax, amax, sound_speed=0.0):
-    """Return (dt, name of the limit that set it)."""
-    lim = {"max_dt": solver.max_dt, "cfl": solver.cfl * h / max(vmax + sound_speed, 1e-12)}
+def choose_dt(solver, material, h, dx, vmax, amax, extra=None):
+    """Return (dt, name of the limit that set it). ``extra``: the pressure solver's own limits
+    (WCSPH: its sound speed)."""
+    lim = {"max_dt": solver.max_dt, "cfl": solver.cfl * h / max(vmax, 1e-12), **(extra or {})}
     if amax > 0:
         lim["acceleration"] = 0.25 * math.sqrt(h / amax)
     if material.viscosity > 0:

@@ -15,7 +15,8 @@ scene with the knob set much finer than any user would, the "reference"):
 SPH error measures after a fixed simulated time (particles keep their identity, the start is the
 same seeded lattice, so particle i of two runs can be compared):
 - density error: mean |rho/rho0 - 1| of interior particles (>= 85 % of the neighbour count of a
-  full support, fluid and wall particles counted: the free surface's deficit is no solver error);
+  full support, the walls counted as the neighbours their image gives: the free surface's deficit
+  is no solver error);
 - position: RMS over particles of |x_i - x_i,ref|, in particle spacings;
 - surface: RMS over xy columns (2 spacings wide) of the top particle's height minus the reference's, um.
 
@@ -122,15 +123,19 @@ def _with_solver(d, **changes):
 # --------------------------------------------------------------------------------------
 # SPH measures
 # --------------------------------------------------------------------------------------
-def interior_mask(x_fluid, x_all, h, fraction=INTERIOR_FRACTION):
-    """Fluid particles with at least ``fraction`` of the full-support neighbour count (fluid + wall
-    particles within h; the full count is the 90th percentile, a particle deep in the pool)."""
+def interior_mask(x_fluid, h, size, spacing, fraction=INTERIOR_FRACTION):
+    """Fluid particles with at least ``fraction`` of the full-support neighbour count (fluid within
+    h, plus the walls as the neighbours their image gives, as the DFSPH solver counts them; the full
+    count is the 90th percentile, a particle deep in the pool)."""
     import numpy as np
 
-    counts = np.zeros(len(x_fluid), int)
+    from ..engine.pressure_dfsph import WALL_NEIGHBOURS
+    from ..engine.walls import wall_density_np
+
+    counts = WALL_NEIGHBOURS * wall_density_np(x_fluid, size, h, spacing)
     for i in range(0, len(x_fluid), 256):  # blocks: 256 x N distances at a time
-        d2 = ((x_fluid[i:i + 256, None, :] - x_all[None, :, :]) ** 2).sum(-1)
-        counts[i:i + 256] = (d2 < h * h).sum(1)
+        d2 = ((x_fluid[i:i + 256, None, :] - x_fluid[None, :, :]) ** 2).sum(-1)
+        counts[i:i + 256] += (d2 < h * h).sum(1)
     full = np.percentile(counts, 90)
     return counts >= fraction * full
 
@@ -196,10 +201,9 @@ def run_sph(scene_dict, dt, sim_time, snap, arch):
             timed_sim += step
         its.append(sim.stats.density_iterations)
         dts.append(step)
-    x_all = sim.p.x.to_numpy()
-    x = x_all[: sim.n].astype(float)
+    x = sim.positions().astype(float)
     rho = sim.densities()[: sim.n] / scene.material.rest_density
-    mask = interior_mask(x, x_all.astype(float), sim.h)
+    mask = interior_mask(x, sim.h, sim.size, sim.p.spacing)
     return dict(x=x, rho=rho, mask=mask, n=sim.n, steps=sim.steps, dt_mean=float(np.mean(dts)),
                 iterations=float(np.mean(its)), cost=timed_wall / max(timed_sim, 1e-12),
                 density_error=density_error(rho, mask), spacing=float(scene.particles.spacing),

@@ -28,6 +28,7 @@ class NeighbourGrid:
         self.cell_of = ti.field(ti.i32, n_total)
         self.rank = ti.field(ti.i32, n_total)
         self.sorted = ti.field(ti.i32, n_total)
+        self.x_sorted = ti.Vector.field(3, ti.f32, n_total)  # positions in cell order: the list search reads them in a row
         self.nb_count = ti.field(ti.i32, n_query)
         self.nb = ti.field(ti.i32, (n_query, MAX_NEIGHBOURS))
         self.overflow = ti.field(ti.i32, ())
@@ -72,10 +73,16 @@ class NeighbourGrid:
                 self.sorted[m2 + 1] = v
 
     @ti.kernel
+    def _gather(self, x: ti.template(), m: ti.i32):
+        for k in range(m):
+            self.x_sorted[k] = x[self.sorted[k]]
+
+    @ti.kernel
     def _lists(self, x: ti.template(), n_query: ti.i32):
         h2 = self.h * self.h
         for i in range(n_query):
-            ci = self.cell_coord(x[i])
+            xi = x[i]
+            ci = self.cell_coord(xi)
             cnt = 0
             for off in ti.grouped(ti.ndrange((-1, 2), (-1, 2), (-1, 2))):
                 cc = ci + off
@@ -83,7 +90,7 @@ class NeighbourGrid:
                     c = self.cell_index(cc)
                     for k in range(self.cell_start[c], self.cell_start[c + 1]):
                         j = self.sorted[k]
-                        if j != i and (x[i] - x[j]).norm_sqr() < h2:
+                        if j != i and (xi - self.x_sorted[k]).norm_sqr() < h2:
                             if cnt < MAX_NEIGHBOURS:
                                 self.nb[i, cnt] = j
                                 cnt += 1
@@ -96,4 +103,5 @@ class NeighbourGrid:
         self._count(x, n_fluid)
         self._prefix_sum()
         self._scatter(n_fluid)
+        self._gather(x, n_fluid)
         self._lists(x, n_fluid)

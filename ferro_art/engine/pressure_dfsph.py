@@ -117,12 +117,6 @@ def _apply(p: ti.template(), gw: ti.template(), gb: ti.template(), inc: ti.templ
         p.v[i] += dt * dv_out[i]
 
 
-@ti.kernel
-def _copy(src: ti.template(), dst: ti.template(), n: ti.i32):
-    for i in range(n):
-        dst[i] = src[i]
-
-
 @ti.data_oriented
 class DFSPH:
     """The pressure-solver interface (see Simulation.step); holds the scratch of the two solves
@@ -133,7 +127,6 @@ class DFSPH:
     def __init__(self, p, scene):
         self.p = p
         self.configure(scene)
-        self.inc = ti.field(ti.f32, p.cap)
         self.dv = ti.Vector.field(3, ti.f32, p.cap)
         self.gw = ti.Vector.field(3, ti.f32, (p.cap, MAX_NEIGHBOURS))  # V_j grad W_ij per neighbour slot
         self.gb = ti.Vector.field(3, ti.f32, p.cap)  # the walls' grad rho_w per particle
@@ -174,16 +167,14 @@ class DFSPH:
     def _solve(self, kf, residual, dt, tol, scale):
         p, n = self.p, self.p.n_fluid
         # warm start: apply last step's pressure first (Bender & Koschier 2017, section 4.3)
-        _copy(kf, self.inc, n)
-        _apply(p, self.gw, self.gb, self.inc, self.dv, dt)
+        _apply(p, self.gw, self.gb, kf, self.dv, dt)
         it, err = 0, 0.0
         while True:
             err = residual(p, self.gw, self.gb, self.nb_eff, dt) / FIXED / n
             if (it >= self.cfg.min_iterations and err <= tol) or it >= self.cfg.max_iterations:
                 break
-            _update_k(p, kf, dt, scale)
-            _copy(p.s, self.inc, n)
-            _apply(p, self.gw, self.gb, self.inc, self.dv, dt)
+            _update_k(p, kf, dt, scale)  # leaves the increments in p.s
+            _apply(p, self.gw, self.gb, p.s, self.dv, dt)
             it += 1
         return it, err
 

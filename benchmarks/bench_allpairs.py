@@ -2,8 +2,9 @@
 
     python benchmarks/bench_allpairs.py [--arch cpu|cuda|auto] [--sizes 4096 16384 40960] [--tsv FILE]
 
-For each N: the Taichi product ``sum_{i != j} T(x_j - x_i) m_i`` (kernel alone, best of
-``--repeats``; and the whole ``dipole_sum`` call with the numpy <-> field copies), next to the
+For each N: the Taichi product ``sum_{i != j} T(x_j - x_i) m_i`` (the kernel launch alone, as
+``MagnetizationSolver.product_seconds`` times it, best of ``--repeats``; and the whole public
+``dipole_sum`` call, numpy in and out), next to the
 numpy reference ``dipole_sum_numpy`` in float32 and float64 (chunks of 256 targets to bound
 memory; for N > 4096 numpy runs a subset of targets and its full time is extrapolated
 linearly in the number of targets -- printed as "est."). Pair interactions per second,
@@ -131,16 +132,16 @@ def main():
         xf = ti.Vector.field(3, ti.f32, shape=n)
         xf.from_numpy(x.astype(np.float32))
         chi, s = 3.0, 1e-3
-        solver._setup(xf, n, s**3, chi, s, None, None)
-        got = solver.dipole_sum(h)  # compiles, fills mom
+        solver.configure(xf, n, s**3, chi, s)
+        got = solver.dipole_sum(h)  # compiles
         best_k = np.inf
+        solver.profile = True  # product_seconds: the synchronised kernel launch alone
         # the machine is shared: best of enough repeats to fill ~1.5 s per size
         for _ in range(max(args.repeats, min(60, int(5e9 / (float(n) * n))))):
-            ti.sync()
-            t = time.perf_counter()
-            solver._product(n, solver._rc2, solver._cut2, False)
-            ti.sync()
-            best_k = min(best_k, time.perf_counter() - t)
+            before = solver.product_seconds
+            solver.dipole_sum(h)
+            best_k = min(best_k, solver.product_seconds - before)
+        solver.profile = False
         best_c = np.inf
         for _ in range(max(2, args.repeats // 2)):
             t = time.perf_counter()
@@ -168,7 +169,7 @@ def main():
         if args.tsv:
             with open(args.tsv, "a") as f:
                 f.write(f"allpairs\t{arch}\t{n}\tproduct kernel\t{best_k * 1e3:.4f}\n")
-                f.write(f"allpairs\t{arch}\t{n}\tdipole_sum + copies\t{best_c * 1e3:.4f}\n")
+                f.write(f"allpairs\t{arch}\t{n}\tdipole_sum (numpy in and out)\t{best_c * 1e3:.4f}\n")
     if arch == "cpu":
         print(f"\ntargets: >= 40x numpy (float32 column is the stricter one) and >= 30 % of the "
               f"theoretical fp32 FMA peak ({peak_theory:.0f} GFLOP/s)")

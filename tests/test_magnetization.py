@@ -39,10 +39,9 @@ def test_product_matches_dense_numpy():
     # float32 Taichi vs float64 numpy at N = 500: < 1e-4 relative (f32 sums of 500 terms ~1e-6)
     x = random_cloud(500, seed=1)
     h = np.random.default_rng(2).normal(size=(500, 3)) * 1e3
-    solver = mz._solver_for(500)
-    n = mz._stage(solver, x, H0)
+    solver = mz.solver_for(500)
     chi = 2.0
-    solver._setup(solver._x_in, n, V, chi, S, None, 2.0 * S)
+    assert solver.configure(x, 500, V, chi, S, None, 2.0 * S) == 500
     ref = chi * V * mz.dipole_sum_numpy(x, h, S)
     got = solver.dipole_sum(h)
     assert np.linalg.norm(got - ref) / np.linalg.norm(ref) < 1e-4
@@ -204,3 +203,76 @@ def test_solve_with_magnets_uses_the_magnet_set():
     assert info["converged"]
     ref = mz.solve_dense(x, V, 2.0, mg.external_field([coil], x), S)
     assert np.linalg.norm(solver.H.to_numpy()[:200] - ref) / np.linalg.norm(ref) < 1e-4
+
+
+def test_public_operator_and_warm_start_api():
+    # the operator and the solve as the report and the engine call them: configure -> apply /
+    # dipole_sum on numpy (the dense matrix's product), solve on numpy arrays with an explicit x0,
+    # reset / warm_state / set_warm_start
+    x = random_cloud(300, seed=9)
+    chi = 3.0
+    b = mg.dipole_field(x, (0.0, 0.0, -0.01), (0.0, 0.0, 1.0))
+    solver = mz.MagnetizationSolver(512)
+    assert solver.configure(x, 300, V, chi, S) == 300
+    h = np.random.default_rng(10).normal(size=(300, 3)) * 1e3
+    a = mz.dense_interaction_matrix(x, V, chi, S)
+    got = solver.apply(h)
+    assert got.shape == (900,)
+    assert np.linalg.norm(got - a @ h.ravel()) / np.linalg.norm(a @ h.ravel()) < 1e-5
+    assert np.allclose(solver.dipole_sum(h).ravel(), (1 + chi / 3) * h.ravel() - got, rtol=1e-9, atol=1e-6)
+    ref = mz.solve_dense(x, V, chi, b, S)
+    m0 = solver.matvecs
+    info = solver.solve(x, 300, b, V, chi, S, tol=1e-7, max_iter=100, warm_start=False)
+    assert info["converged"] and info["residual_kind"] == "true"
+    assert solver.matvecs - m0 == info["matvecs"]
+    assert np.linalg.norm(solver.field_numpy() - ref) / np.linalg.norm(ref) < 1e-5
+    w = solver.warm_state()
+    assert np.allclose(w["h"], solver.field_numpy(), rtol=1e-6) and np.allclose(w["h_ext"], b)
+    # warm: nothing left to do; reset: cold again, as many iterations as the first solve
+    assert solver.solve(x, 300, b, V, chi, S, tol=1e-6, max_iter=100)["iterations"] == 0
+    solver.reset()
+    assert solver.warm_state() is None and not np.any(solver.H.to_numpy())
+    cold = solver.solve(x, 300, b, V, chi, S, tol=1e-6, max_iter=100)
+    assert cold["iterations"] > 3
+    # an explicit warm start (the report's): the exact answer costs no iteration; x0 overrides it
+    solver.set_warm_start(ref, b)
+    assert solver.solve(x, 300, b, V, chi, S, tol=1e-6, max_iter=100)["iterations"] == 0
+    again = solver.solve(x, 300, b, V, chi, S, tol=1e-6, max_iter=100, x0=b / (1 + chi / 3))
+    assert again["iterations"] == cold["iterations"]
+
+
+def test_loose_tolerance_trusts_the_gmres_estimate():
+    # for tol >= TRUE_RESIDUAL_TOL a converged solve is not confirmed by one more product (the
+    # estimate and the true residual differ by the float32 product's rounding, ~1e-6): one product
+    # for the initial residual plus one per Krylov step, and the true residual still within tol
+    x = random_cloud(400, seed=11)
+    b = mg.dipole_field(x, (0.0, 0.0, -0.01), (0.0, 0.0, 1.0))
+    solver = mz.MagnetizationSolver(512)
+    for tol in (1e-4, 1e-3):
+        info = solver.solve(x, 400, b, V, 2.0, S, tol=tol, max_iter=50, warm_start=False)
+        assert info["converged"] and info["residual_kind"] == "estimate"
+        assert info["matvecs"] == info["iterations"] + 1
+        true = np.linalg.norm(b.ravel() - solver.apply(solver.field_numpy())) / np.linalg.norm(b)
+        assert true <= tol * 1.01 + 1e-6, (tol, true, info["residual"])
+    strict = solver.solve(x, 400, b, V, 2.0, S, tol=1e-6, max_iter=50, warm_start=False)
+    assert strict["residual_kind"] == "true" and strict["matvecs"] == strict["iterations"] + 2
+    confirmed = solver.solve(x, 400, b, V, 2.0, S, tol=1e-4, max_iter=50, warm_start=False, true_residual=True)
+    assert confirmed["residual_kind"] == "true" and confirmed["matvecs"] == confirmed["iterations"] + 2
+
+
+def test_magnet_set_upload_matches_the_closed_forms():
+    # MagnetSet.update packs every magnet into one table (one kernel launch): the fields of a bar,
+    # a coil and a dipole together, against the numpy closed forms
+    states = [
+        MagnetState("bar", (0.01, 0.0, -0.02), (0, 0, 1), 50.0, length=0.02),
+        MagnetState("coil", (-0.01, 0.005, -0.015), (0, 1, 1), 20.0, radius=0.01, turns=5),
+        MagnetState("dipole", (0.0, 0.02, -0.03), (1, 0, 1), 2.0),
+    ]
+    mags = mg.MagnetSet(4)
+    mags.update(states)
+    pts = random_cloud(64, seed=12) + [0.0, 0.0, 0.002]
+    ref = mg.external_field(states, pts)
+    got = mags.field_at(pts)
+    assert np.abs(got - ref).max() / np.abs(ref).max() < 1e-4
+    mags.update(states[:1])  # fewer magnets: the rest are off
+    assert np.allclose(mags.field_at(pts), mg.external_field(states[:1], pts), rtol=1e-4, atol=1e-3)

@@ -36,7 +36,7 @@ def test_files_and_columns(report):
     assert (out / "magnetization.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (out / "magnetization.png").stat().st_size < 300_000
     assert tuple(rows[0].keys()) == rep.CSV_COLUMNS
-    assert {r["study"] for r in rows} == {"convergence", "every"}
+    assert {r["study"] for r in rows} == {"convergence", "every", "tol"}
     methods = {r["method"] for r in rows if r["study"] == "convergence"}
     assert methods == {m for m, _ in rep.METHODS}
     md = (out / "magnetization.md").read_text()
@@ -115,3 +115,23 @@ def test_warm_start_plus_external_change(report, chi):
         # fluid screens most of the external change (H_in ~ H_ext / (1 + chi) in a layer), so adding
         # all of it overshoots: measured 1.8x farther there, not asserted
         assert float(hs[0]["rmse"]) < float(hw[0]["rmse"])
+
+
+def test_tolerance_study(report):
+    # study 3: the preset's k, two tolerances, the same state and warm start: a looser tol needs no
+    # more products per solve, and its solves stay within that tol's error (~ tol: GMRES's residual
+    # bounds the relative error by the condition number, ~ 1 + chi); the report names one tol
+    out, rows = report
+    tr = [r for r in rows if r["study"] == "tol"]
+    assert tr and {r["method"] for r in tr} == {rep.FOLLOW}
+    tols = sorted({float(r["tol"]) for r in tr})
+    assert len(tols) == 2
+    per_solve = {}
+    for t in tols:
+        solves = [r for r in tr if float(r["tol"]) == t and int(r["matvecs"]) > 0]
+        assert solves, t
+        per_solve[t] = sum(int(r["matvecs"]) for r in solves) / len(solves)
+        assert all(float(r["rmse"]) < 10 * t for r in solves)
+    assert per_solve[tols[1]] <= per_solve[tols[0]]
+    md = (out / "magnetization.md").read_text()
+    assert "## 3. Solver tolerance" in md and "**tol = " in md

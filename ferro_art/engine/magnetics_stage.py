@@ -4,10 +4,19 @@ Built by Simulation only when the scene has magnets (so a scene without them com
 none of this). Re-solves the magnetization every `magnetization.every` steps, warm-started
 from the previous solution plus the change of the applied field. In between, the particles' own
 contribution H - H_ext of the last solve is kept and the current H_ext added: that follows a moving
-magnet exactly and leaves only the particles' motion as error (docs/magnetization: worst error
-5.6 % instead of 8.0 % at k = 8). Non-convergence is recorded in `last_info` (and the step
-stats), never silent.
+magnet exactly and leaves only the particles' motion as error (docs/magnetization, study 2, measures
+both against a fresh solve at every step; study 3 the solver tolerance). Non-convergence is
+recorded in `last_info` (and the step stats), never silent.
+
+Cost accounting (always on, no synchronisation): ``solves``, ``matvecs`` (all-pairs products)
+and ``steps`` since the last reset. With ``sim.profile = True`` the stage also sums the wall
+time of its parts in ``timings`` (seconds; keys ``h_ext``, ``solve``, ``products`` (inside
+``solve``), ``refresh``, ``kelvin``), synchronised like Simulation's own per-stage times (its
+"forces" stage includes this one), and their CPU time (all threads, ``time.process_time``) in
+``cpu_timings``: on a shared machine the CPU time of a stage is steadier than its wall time.
 """
+import time
+
 import taichi as ti
 
 
@@ -37,6 +46,8 @@ class MagneticsStage:
         self.h_ext = ti.Vector.field(3, ti.f32, cap)
         self.h_ext_solved = ti.Vector.field(3, ti.f32, cap)  # H_ext that the current H was solved with
         self.solver = MagnetizationSolver(cap)
+        self.timings: dict = {}
+        self.cpu_timings: dict = {}
         self.configure(s)
         self.reset()
 
@@ -53,32 +64,79 @@ class MagneticsStage:
         self.calls = 0
         self.last_info: dict = {}
         self.unconverged = 0  # solves that did not reach tol
+        self.solves = 0
+        self.matvecs = 0
+        self.steps = 0
+        self.timings = {}
+        self.cpu_timings = {}
+
+    @staticmethod
+    def _now():
+        return time.perf_counter(), time.process_time()
+
+    def _lap(self, key, t0):
+        """Add the wall and CPU time since t0 (synchronised) to timings[key] and
+        cpu_timings[key]; return now. Profiling only."""
+        ti.sync()
+        now = self._now()
+        self.timings[key] = self.timings.get(key, 0.0) + now[0] - t0[0]
+        self.cpu_timings[key] = self.cpu_timings.get(key, 0.0) + now[1] - t0[1]
+        return now
 
     def update_field(self, states):
         """External field and magnetization at the current particle positions."""
         p = self.sim.p
+        prof = bool(getattr(self.sim, "profile", False))
+        if prof:
+            ti.sync()
+            t = self._now()
         self.magnets.update(states)
         self.magnets.fill_external(p.x, p.n_fluid, self.h_ext)
+        if prof:
+            t = self._lap("h_ext", t)
         if self.calls % self.cfg.every == 0:
+            self.solver.profile = prof
+            s0 = self.solver.product_seconds
             info = self.solver.solve(
                 p.x, p.n_fluid, self.h_ext, p.V0, self.chi, p.spacing,
                 method=self.cfg.method, tol=self.cfg.tol, max_iter=self.cfg.max_iter, warm_start=True,
             )
             self.last_info = info
+            self.solves += 1
+            self.matvecs += int(info.get("matvecs", 0))
             if not info.get("converged", True):
                 self.unconverged += 1
-            st = self.sim.stats
-            st.magnetization_iterations = int(info.get("iterations", 0))
-            st.magnetization_converged = bool(info.get("converged", True))
             _copy(self.h_ext, self.h_ext_solved, p.n_fluid)
+            if prof:
+                self.timings["products"] = self.timings.get("products", 0.0) + self.solver.product_seconds - s0
+                t = self._lap("solve", t)
         else:
             _refresh(self.solver.H, self.h_ext, self.h_ext_solved, p.n_fluid)
+            if prof:
+                t = self._lap("refresh", t)
         self.calls += 1
 
-    def add_forces(self, states):
+    def add_forces(self, states) -> dict:
+        """The Kelvin force into p.a; returns the stage's stats (the last solve's iterations and
+        convergence, the unconverged count) for the step stats."""
         self.update_field(states)
         if self.chi > 0:
+            prof = bool(getattr(self.sim, "profile", False))
+            if prof:
+                t = self._now()
             add_kelvin_force(self.sim.p, self.solver.H, self.chi, self.a_max, 0)
+            if prof:
+                self._lap("kelvin", t)
+        self.steps += 1
+        info = self.last_info
+        return {"iterations": int(info.get("iterations", 0)), "converged": bool(info.get("converged", True)),
+                "unconverged": self.unconverged, "solves": self.solves}
+
+    def cost(self) -> dict:
+        """Counters since the last reset: steps, solves, matvecs, matvecs per solve and per step."""
+        return dict(steps=self.steps, solves=self.solves, matvecs=self.matvecs,
+                    matvecs_per_solve=self.matvecs / self.solves if self.solves else 0.0,
+                    matvecs_per_step=self.matvecs / self.steps if self.steps else 0.0)
 
     def field_numpy(self):
         return self.solver.H.to_numpy()[: self.sim.n]

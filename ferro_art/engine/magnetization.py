@@ -40,7 +40,9 @@ symmetric). Methods:
 
 The hot loop
 ------------
-``MagnetizationSolver._product`` computes ``P_j = sum_i T~(x_j - x_i) m~_i`` for all targets:
+``MagnetizationSolver.apply`` / ``dipole_sum`` launch one kernel that folds the moments
+``m~ = coef H`` from the numpy iterate and computes ``P_j = sum_i T~(x_j - x_i) m~_i`` for all targets
+(writing ``diag H + sign P`` straight into a float64 numpy array: no field copies per product):
 outer parallel loop over targets (one per thread on CUDA, blocks of targets per core on CPU),
 inner loop over sources in tiles of ``TILE`` with float32 partial sums held in registers (no
 atomics; the per-tile partial sums bound the float32 rounding); positions and moments are
@@ -50,13 +52,16 @@ are in units of the spacing and the ``V chi / (4 pi s^3)`` factor is folded into
 moments, so the loop is unit free. The i = j term is not branched away: with r clamped to s
 it is exactly ``-m_j / s^3`` and is added back after the loop.
 
-Flops per pair (FMA = 2, rsqrt = 1), checked against the x86 code LLVM emits (3 vsubps,
-vmulps + 2 vfmadd for r^2, vmaxps, vsqrtps + vdivps, vmulps + 2 vfmadd for m.r, 4 vmulps,
-6 vfnmadd): 3 (difference) + 5 (r^2) + 1 (clamp) + 1 (rsqrt) + 2 (1/r^2, 1/r^3) + 5 (m.r)
-+ 2 (3 m.r / r^2) + 12 (per component: s dx - m, times 1/r^3, accumulate) = 31
-(``FLOPS_PER_PAIR``). On the CPU the loop runs 8 lanes wide (ymm, LLVM's choice) and is
-probably bound by the divider (vsqrtps + vdivps per 8 pairs); a bit-trick rsqrt with two
-Newton steps (no divider) measured 20 % slower, so the plain ``ti.rsqrt`` stays.
+Flops per pair (FMA = 2, division and square root = 1 each): 3 (difference) + 5 (r^2) + 1 (clamp)
++ 1 (q = 3/d^2) + 2 (w = q sqrt(q)) + 5 (m.r) + 1 (s = q m.r) + 12 (per component: s dx - m,
+times w, accumulate) = 30 (``FLOPS_PER_PAIR``). On the CPU the loop runs 8 lanes wide (ymm,
+LLVM's choice) and is bound by the divider (one vdivps and one vsqrtps per 8 pairs, ~11 cycles on
+this Xeon) with the FMA ports close behind (~19 vector operations per 8 pairs, 2 ports). Measured
+(CPU time of the product at N = 6534, 2 cores): rsqrt + 1/d^2 + 1/d^3 23.5 ms, 1/d^2 then sqrt
+21.3 ms, the q form 20.6 ms. A bit-trick rsqrt with two Newton steps (no divider) measured 20 %
+slower (it moves the work onto the FMA ports), and a symmetric kernel (each pair once, its
+transpose scattered into per-tile accumulators; tiles paired by a round-robin schedule so that
+concurrent tasks never share a tile) 10-15 % less CPU time for 25 launches per product: not used.
 """
 import math
 import time
@@ -68,7 +73,8 @@ import taichi as ti
 from . import backend
 
 FOUR_PI = 4.0 * math.pi
-FLOPS_PER_PAIR = 31
+FLOPS_PER_PAIR = 30
+INV_SQRT27 = 1.0 / math.sqrt(27.0)  # 3^-1.5: the factor the hot loop leaves out of w = (3/d^2)^1.5
 TILE = 1024  # sources per partial sum (float32 accumulation error ~ (TILE + N/TILE) eps)
 METHODS = ("krylov", "fixed_point", "neighbours", "neighbours_fixed_point", "external")
 
@@ -139,22 +145,61 @@ def solve_dense(positions, volume, chi, h_ext, spacing=None, smoothing=None, cut
 # --------------------------------------------------------------------------------------
 # GMRES(m), float64, matrix-free
 # --------------------------------------------------------------------------------------
-def gmres(matvec, b, x0, tol=1e-6, max_iter=100, restart=30, callback=None):
+TRUE_RESIDUAL_TOL = 1e-5  # below this tol, convergence is confirmed by a true residual (one more product)
+
+
+# GMRES's vector work without BLAS: numpy's OpenBLAS runs dot / nrm2 / gemv of this size (3N ~ 2e4)
+# on its own threads, which then spin-wait on the cores the Taichi kernels need. Measured in the
+# default preset's time step on 2 cores: the stage's non-product time fell from 46 to 1 ms per step
+# and the SPH's from 41 to 25 ms with OPENBLAS_NUM_THREADS=1; einsum's own loops do the same
+# without touching the process's BLAS settings.
+def _dot(a, b) -> float:
+    return float(np.einsum("i,i->", a, b))
+
+
+def _norm(a) -> float:
+    return math.sqrt(_dot(a, a))
+
+
+def _combine(vs, y):
+    """``vs.T @ y`` (sum_k y_k vs[k]) without BLAS."""
+    return np.einsum("ki,k->i", vs, y)
+
+
+def _upper_solve(r, g):
+    """``y`` with ``r y = g`` for the upper triangle of the k x k matrix r (k <= restart)."""
+    k = len(g)
+    y = np.zeros(k)
+    for i in range(k - 1, -1, -1):
+        y[i] = (g[i] - float(np.dot(r[i, i + 1 : k], y[i + 1 : k]))) / r[i, i]
+    return y
+
+
+def gmres(matvec, b, x0, tol=1e-6, max_iter=100, restart=30, callback=None, true_residual=None):
     """Restarted GMRES for ``matvec(x) = b`` (flat float64 vectors).
 
-    Returns ``(x, info)``; info: iterations (Krylov steps), matvecs, residual (true relative
-    residual ``|b - A x| / |b|`` recomputed at every restart), converged, reason.
-    ``callback(iteration, x_k, residual_estimate)`` is called after every Krylov step.
+    Returns ``(x, info)``; info: iterations (Krylov steps), matvecs, residual (relative,
+    ``|b - A x| / |b|``), residual_kind ("true": recomputed with a product; "estimate": GMRES's
+    own least-squares residual), converged, reason. ``callback(iteration, x_k, residual_estimate)``
+    is called after every Krylov step.
+
+    ``true_residual``: whether a cycle that GMRES's estimate calls converged is confirmed with
+    one more product ``b - A x``. None (default): only for ``tol < TRUE_RESIDUAL_TOL``. The
+    estimate is exact for the operator as applied; the two differ by the float32 product's
+    rounding (~1e-6 relative), which matters only near that floor (the stall check below). Above
+    it the extra product (1 of the 5-6 a warm-started stage solve needs) buys nothing. A restart
+    and the iteration cap always recompute the true residual.
     """
-    bnorm = float(np.linalg.norm(b))
+    bnorm = _norm(b)
     x = np.array(x0, dtype=float, copy=True)
-    info = dict(iterations=0, matvecs=0, residual=0.0, converged=True, reason="")
+    info = dict(iterations=0, matvecs=0, residual=0.0, residual_kind="true", converged=True, reason="")
     if bnorm == 0.0:
         x[:] = 0.0
         return x, info
+    confirm = (tol < TRUE_RESIDUAL_TOL) if true_residual is None else bool(true_residual)
     r = b - matvec(x)
     info["matvecs"] += 1
-    beta = float(np.linalg.norm(r))
+    beta = _norm(r)
     res = beta / bnorm
     it = 0
     best_x, best_res = x.copy(), res
@@ -169,7 +214,7 @@ def gmres(matvec, b, x0, tol=1e-6, max_iter=100, restart=30, callback=None):
             info.update(converged=False, reason=f"max_iter={max_iter} reached")
             break
         m = min(restart, max_iter - it)
-        vs = np.zeros((m + 1, len(b)))
+        vs = np.empty((m + 1, len(b)))  # rows past the last used one are never read
         hh = np.zeros((m + 1, m))
         cs = np.zeros(m)
         sn = np.zeros(m)
@@ -177,14 +222,15 @@ def gmres(matvec, b, x0, tol=1e-6, max_iter=100, restart=30, callback=None):
         vs[0] = r / beta
         g[0] = beta
         k_used = 0
+        est = res
         for k in range(m):
             w = matvec(vs[k])
             info["matvecs"] += 1
             it += 1
             for i in range(k + 1):  # modified Gram-Schmidt
-                hh[i, k] = np.dot(w, vs[i])
+                hh[i, k] = _dot(w, vs[i])
                 w -= hh[i, k] * vs[i]
-            hk = float(np.linalg.norm(w))
+            hk = _norm(w)
             hh[k + 1, k] = hk
             if hk > 0.0:
                 vs[k + 1] = w / hk
@@ -204,18 +250,22 @@ def gmres(matvec, b, x0, tol=1e-6, max_iter=100, restart=30, callback=None):
             k_used = k + 1
             est = abs(g[k + 1]) / bnorm
             if callback is not None:
-                y = np.linalg.solve(np.triu(hh[: k + 1, : k + 1]), g[: k + 1])
-                callback(it, x + vs[: k + 1].T @ y, est)
+                y = _upper_solve(hh[: k + 1, : k + 1], g[: k + 1])
+                callback(it, x + _combine(vs[: k + 1], y), est)
             if est <= tol or hk == 0.0:
                 break
         if k_used == 0:
             info.update(converged=False, reason="GMRES breakdown (singular or non-finite operator)")
             break
-        y = np.linalg.solve(np.triu(hh[:k_used, :k_used]), g[:k_used])
-        x = x + vs[:k_used].T @ y
+        y = _upper_solve(hh[:k_used, :k_used], g[:k_used])
+        x = x + _combine(vs[:k_used], y)
+        if est <= tol and not confirm and np.all(np.isfinite(x)):
+            res = est
+            info["residual_kind"] = "estimate"
+            break
         r = b - matvec(x)
         info["matvecs"] += 1
-        beta = float(np.linalg.norm(r))
+        beta = _norm(r)
         prev, res = res, beta / bnorm
         if np.isfinite(res) and res < best_res:
             best_x, best_res = x.copy(), res
@@ -233,12 +283,27 @@ def gmres(matvec, b, x0, tol=1e-6, max_iter=100, restart=30, callback=None):
 # --------------------------------------------------------------------------------------
 # Taichi solver
 # --------------------------------------------------------------------------------------
+def _is_field(a) -> bool:
+    return isinstance(a, ti.Field)
+
+
 @ti.data_oriented
 class MagnetizationSolver:
     """All-pairs magnetization of up to ``n_max`` particles.
 
     Fields: ``H`` (vec3, n_max): macroscopic field at each particle [A/m] (see module doc);
     ``M`` (vec3, n_max) = chi H [A/m]. Both are valid for the first n after :meth:`solve`.
+
+    The operator (*) as a public API, for the engine, the report and the tests:
+
+    * :meth:`configure` (positions and constants), then :meth:`apply` (``A H``) and
+      :meth:`dipole_sum` (``chi V sum T H``), numpy in and out: one fused Taichi launch each;
+    * :meth:`solve` (Taichi fields or numpy arrays in; H and M fields out; ``x0`` for an
+      explicit initial guess), :meth:`solve_with_magnets`;
+    * the warm start: :meth:`reset` (forget it), :meth:`warm_state` / :meth:`set_warm_start`.
+
+    ``matvecs`` counts the all-pairs products since construction (benchmarks); with
+    ``profile = True`` ``product_seconds`` sums their wall time (synchronised).
     """
 
     def __init__(self, n_max: int):
@@ -251,25 +316,35 @@ class MagnetizationSolver:
         # defeats LLVM's vectoriser)
         self.px, self.py, self.pz = (ti.field(ti.f32, shape=n) for _ in range(3))
         self.mx, self.my, self.mz = (ti.field(ti.f32, shape=n) for _ in range(3))
-        self.h_in = ti.Vector.field(3, ti.f32, shape=n)  # H iterate from numpy
-        self.P = ti.Vector.field(3, ti.f32, shape=n)  # product out
-        self._h_np = np.zeros((n, 3), np.float32)
         self._h_ext = None  # H_ext for solve_with_magnets, made on first use
-        self._x_in = None  # vec3 staging fields for the numpy API, made on first use
-        self._h_in = None
-        self._h_prev = None
-        self._b_prev = None  # H_ext of the last solve (warm start adds its change)
-        self._n_prev = -1
+        self._warm = None  # (H, H_ext) of the last solve: the warm start
+        self.n = 0  # particles of the last configure
+        self.chi = 0.0
+        self.matvecs = 0
+        self.profile = False
+        self.product_seconds = 0.0
         self.last_info: dict = {}
 
+    # ---- warm start --------------------------------------------------------------------
     def reset(self) -> None:
         """Forget the warm start (the next solve starts cold, as the first one), in place."""
         self.H.fill(0.0)
         self.M.fill(0.0)
-        self._h_prev = None
-        self._b_prev = None
-        self._n_prev = -1
+        self._warm = None
         self.last_info = {}
+
+    def warm_state(self):
+        """The warm start the next solve would use: ``dict(h=(n,3), h_ext=(n,3))`` (copies), or None."""
+        if self._warm is None:
+            return None
+        return dict(h=self._warm[0].copy(), h_ext=None if self._warm[1] is None else self._warm[1].copy())
+
+    def set_warm_start(self, h, h_ext=None) -> None:
+        """Make ``h`` (n,3) the last solution; ``h_ext`` the applied field it was solved with
+        (the next solve then adds the field's change, as after a solve), or None (``h`` alone)."""
+        h = np.array(h, dtype=float).reshape(-1, 3)
+        b = None if h_ext is None else np.array(np.broadcast_to(np.asarray(h_ext, float), h.shape))
+        self._warm = (h, b)
 
     # ---- kernels -----------------------------------------------------------------------
     @ti.kernel
@@ -280,15 +355,37 @@ class MagnetizationSolver:
             self.pz[i] = x_field[i][2] * inv_s
 
     @ti.kernel
-    def _load_moments(self, n: ti.i32, coef: ti.f32):
+    def _load_positions_array(self, x: ti.types.ndarray(dtype=ti.f64, ndim=2), n: ti.i32, inv_s: ti.f64):
         for i in range(n):
-            self.mx[i] = coef * self.h_in[i][0]
-            self.my[i] = coef * self.h_in[i][1]
-            self.mz[i] = coef * self.h_in[i][2]
+            self.px[i] = ti.cast(x[i, 0] * inv_s, ti.f32)
+            self.py[i] = ti.cast(x[i, 1] * inv_s, ti.f32)
+            self.pz[i] = ti.cast(x[i, 2] * inv_s, ti.f32)
 
     @ti.kernel
-    def _product(self, n: ti.i32, rc2: ti.f32, cut2: ti.f32, use_cut: ti.template()):
-        """P[j] = sum_{i != j} T~(x_j - x_i) m~_i; T~ = 3 r r^T/d^5 - I/d^3, d = max(r, rc)."""
+    def _field_to_array(self, f: ti.template(), n: ti.i32, out: ti.types.ndarray(dtype=ti.f64, ndim=2)):
+        for i in range(n):
+            for k in ti.static(range(3)):
+                out[i, k] = ti.cast(f[i][k], ti.f64)
+
+    @ti.kernel
+    def _matvec(
+        self,
+        n: ti.i32,
+        h: ti.types.ndarray(dtype=ti.f64, ndim=2),
+        out: ti.types.ndarray(dtype=ti.f64, ndim=2),
+        coef: ti.f64,
+        diag: ti.f64,
+        sign: ti.f64,
+        rc2: ti.f32,
+        cut2: ti.f32,
+        use_cut: ti.template(),
+    ):
+        """out = diag h + sign P, P[j] = sum_{i != j} T~(x_j - x_i) m~_i, m~ = coef h (one launch:
+        the moments, then the product); T~ = 3 r r^T/d^5 - I/d^3, d = max(r, rc)."""
+        for i in range(n):
+            self.mx[i] = ti.cast(coef * h[i, 0], ti.f32)
+            self.my[i] = ti.cast(coef * h[i, 1], ti.f32)
+            self.mz[i] = ti.cast(coef * h[i, 2], ti.f32)
         irc3 = 1.0 / (rc2 * ti.sqrt(rc2))
         ntiles = (n + TILE - 1) // TILE
         ti.loop_config(block_dim=128)
@@ -313,55 +410,81 @@ class MagnetizationSolver:
                     r2 = dx * dx + dy * dy + dz * dz
                     # select, not ti.max: max carries NaN handling (2 extra instructions; 7 % slower)
                     d2 = ti.select(r2 > rc2, r2, rc2)
-                    ir = ti.rsqrt(d2)
-                    ir2 = ir * ir
-                    ir3 = ir * ir2
+                    # q = 3/d^2 and w = q^1.5 = 3^1.5/d^3: one division and one square root (the
+                    # divider is the bound) and two multiplications fewer than rsqrt, 1/d^2, 1/d^3 and
+                    # 3 m.r/d^2 (12 % less CPU time); 3^1.5 is taken out after the loop
+                    q = 3.0 / d2
+                    w = q * ti.sqrt(q)
                     if ti.static(use_cut):
-                        ir3 = ti.select(r2 < cut2, ir3, 0.0)
-                    s = 3.0 * (mx * dx + my * dy + mz * dz) * ir2
-                    bx += (s * dx - mx) * ir3
-                    by += (s * dy - my) * ir3
-                    bz += (s * dz - mz) * ir3
+                        w = ti.select(r2 < cut2, w, 0.0)
+                    s = (mx * dx + my * dy + mz * dz) * q
+                    bx += (s * dx - mx) * w
+                    by += (s * dy - my) * w
+                    bz += (s * dz - mz) * w
                 ax += bx
                 ay += by
                 az += bz
             # the i = j term above is T~(0) m_j = -m_j / rc^3: remove it
-            self.P[j] = ti.Vector([ax + self.mx[j] * irc3, ay + self.my[j] * irc3, az + self.mz[j] * irc3])
+            out[j, 0] = diag * h[j, 0] + sign * ti.cast(ax * INV_SQRT27 + self.mx[j] * irc3, ti.f64)
+            out[j, 1] = diag * h[j, 1] + sign * ti.cast(ay * INV_SQRT27 + self.my[j] * irc3, ti.f64)
+            out[j, 2] = diag * h[j, 2] + sign * ti.cast(az * INV_SQRT27 + self.mz[j] * irc3, ti.f64)
 
     @ti.kernel
-    def _store(self, n: ti.i32, h: ti.types.ndarray(), chi: ti.f32):
+    def _store(self, n: ti.i32, h: ti.types.ndarray(dtype=ti.f64, ndim=2), chi: ti.f32):
         for i in range(n):
-            v = ti.Vector([h[i, 0], h[i, 1], h[i, 2]], ti.f32)
+            v = ti.Vector([ti.cast(h[i, 0], ti.f32), ti.cast(h[i, 1], ti.f32), ti.cast(h[i, 2], ti.f32)])
             self.H[i] = v
             self.M[i] = chi * v
 
     # ---- operator ----------------------------------------------------------------------
-    def _setup(self, x_field, n, volume, chi, spacing, smoothing, cutoff):
+    def configure(self, x, n, volume, chi, spacing, smoothing=None, cutoff=None) -> int:
+        """Positions and constants of the operator (*) for :meth:`apply` / :meth:`dipole_sum`.
+
+        x: ti.Vector.field(3) or array (N,3) [m] (its first n rows); volume [m^3]; spacing [m]
+        (the unit of the hot loop; also the default smoothing length ``s``); cutoff [m] of the
+        neighbours-only product (default 2 spacings). Returns n.
+        """
+        n = int(n)
+        if n > self.n_max:
+            raise ValueError(f"n = {n} > n_max = {self.n_max}")
         s = float(spacing)
-        self._n = n
-        self._chi = float(chi)
+        self.n = n
+        self.chi = float(chi)
         self._coef = float(volume) * float(chi) / (FOUR_PI * s**3)  # m~ = coef * H
         sm = s if smoothing is None else float(smoothing)
         self._rc2 = (sm / s) ** 2
         cut = 2.0 * s if cutoff is None else float(cutoff)
         self._cut2 = (cut / s) ** 2
-        self._load_positions(x_field, n, 1.0 / s)
+        if n > 0:
+            if _is_field(x):
+                self._load_positions(x, n, 1.0 / s)
+            else:
+                xa = np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(-1, 3)[:n])
+                self._load_positions_array(xa, n, 1.0 / s)
+        return n
+
+    def _run(self, h, diag, sign, use_cut):
+        n = self.n
+        hh = np.ascontiguousarray(np.asarray(h, dtype=np.float64).reshape(n, 3))
+        out = np.empty((n, 3), np.float64)
+        if self.profile:
+            ti.sync()
+            t = time.perf_counter()
+        self._matvec(n, hh, out, self._coef, float(diag), float(sign), self._rc2, self._cut2, bool(use_cut))
+        if self.profile:
+            ti.sync()
+            self.product_seconds += time.perf_counter() - t
+        self.matvecs += 1
+        return out
 
     def dipole_sum(self, h, use_cut=False):
-        """``sum_{i != j} chi V T(x_j - x_i) H_i`` (n,3) for the positions of the last setup."""
-        n = self._n
-        self._h_np[:n] = np.asarray(h, float).reshape(n, 3)
-        self._h_np[n:] = 0.0
-        self.h_in.from_numpy(self._h_np)
-        self._load_moments(n, self._coef)
-        self._product(n, self._rc2, self._cut2, bool(use_cut))
+        """``sum_{i != j} chi V T(x_j - x_i) H_i`` (n,3) [A/m] for the positions of the last configure."""
         # T~(r/s) m~ = 4 pi s^3 T(r) (V chi / (4 pi s^3)) H = chi V T(r) H: already in A/m
-        return self.P.to_numpy()[:n].astype(float)
+        return self._run(h, 0.0, 1.0, use_cut)
 
     def apply(self, h, use_cut=False):
-        """``A H`` (flat) of (*)."""
-        hh = np.asarray(h, float).reshape(-1, 3)
-        return ((1.0 + self._chi / 3.0) * hh - self.dipole_sum(hh, use_cut)).ravel()
+        """``A H`` (flat, 3n) of (*): ``(1 + chi/3) H - chi V sum T H``, the diagonal in float64."""
+        return self._run(h, 1.0 + self.chi / 3.0, -1.0, use_cut).ravel()
 
     # ---- solve -------------------------------------------------------------------------
     def solve(
@@ -380,13 +503,19 @@ class MagnetizationSolver:
         cutoff=None,
         restart=30,
         callback=None,
+        x0=None,
+        true_residual=None,
     ) -> dict:
         """Solve (*) for the first n particles; the result goes to ``self.H`` and ``self.M``.
 
-        x_field, h_ext_field: ti.Vector.field(3, f32) [m], [A/m]. Returns a dict with
-        iterations, residual (relative, |H_ext - A H| / |H_ext|), converged, seconds, method,
-        matvecs, reason (why not converged; "" otherwise). Never leaves NaN in H: on a
-        non-finite residual it keeps the best finite iterate and says so.
+        x_field, h_ext_field: ti.Vector.field(3, f32) or numpy arrays ((N,3); H_ext also (3,))
+        [m], [A/m]. Initial guess: ``x0`` (n,3) if given; else, with ``warm_start``, the last
+        solution plus the change of H_ext since then (the particles' own field kept); else the
+        uniform-sphere guess ``H_ext / (1 + chi/3)``. ``true_residual``: see :func:`gmres`.
+        Returns a dict with iterations, matvecs (all-pairs products), residual (relative,
+        |H_ext - A H| / |H_ext|; residual_kind says whether recomputed or GMRES's estimate),
+        converged, seconds, method, reason (why not converged; "" otherwise). Never leaves NaN in
+        H: on a non-finite residual it keeps the best finite iterate and says so.
         """
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -394,7 +523,13 @@ class MagnetizationSolver:
         if n > self.n_max:
             raise ValueError(f"n = {n} > n_max = {self.n_max}")
         t0 = time.perf_counter()
-        b = h_ext_field.to_numpy()[:n].astype(float)
+        if _is_field(h_ext_field):
+            b = np.empty((n, 3), np.float64)
+            if n:
+                self._field_to_array(h_ext_field, n, b)
+        else:
+            b = np.array(np.broadcast_to(np.asarray(h_ext_field, float), (n, 3)) if np.ndim(h_ext_field) == 1
+                         else np.asarray(h_ext_field, float).reshape(-1, 3)[:n])
         info = dict(method=method, n=n, iterations=0, matvecs=0, residual=0.0, converged=True, reason="")
         if not np.all(np.isfinite(b)):
             info.update(converged=False, reason="non-finite H_ext")
@@ -402,22 +537,25 @@ class MagnetizationSolver:
         if method == "external" or n == 0:
             h = b
         else:
-            self._setup(x_field, n, volume, chi, spacing, smoothing, cutoff)
+            self.configure(x_field, n, volume, chi, spacing, smoothing, cutoff)
             use_cut = method.startswith("neighbours")
-            x0 = b / (1.0 + chi / 3.0)  # the uniform-sphere guess
-            if warm_start and self._n_prev == n and self._h_prev is not None and np.all(np.isfinite(self._h_prev)):
-                x0 = self._h_prev
-                if self._b_prev is not None:
+            if x0 is not None:
+                guess = np.asarray(x0, float).reshape(n, 3)
+            else:
+                guess = b / (1.0 + chi / 3.0)  # the uniform-sphere guess
+                w = self._warm
+                if warm_start and w is not None and len(w[0]) == n and np.all(np.isfinite(w[0])):
                     # plus the change of the applied field since then (the particles' own part kept):
                     # never more iterations than the plain warm start (docs/magnetization)
-                    x0 = self._h_prev + (b - self._b_prev)
+                    guess = w[0] if w[1] is None else w[0] + (b - w[1])
             if method in ("krylov", "neighbours"):
                 hflat, ginfo = gmres(
-                    lambda v: self.apply(v, use_cut), b.ravel(), x0.ravel(), tol, max_iter, restart, callback
+                    lambda v: self.apply(v, use_cut), b.ravel(), guess.ravel(), tol, max_iter, restart, callback,
+                    true_residual,
                 )
                 h = hflat.reshape(n, 3)
             else:
-                h, ginfo = self._fixed_point(b, x0, chi, tol, max_iter, use_cut, callback)
+                h, ginfo = self._fixed_point(b, guess, chi, tol, max_iter, use_cut, callback)
             reason = info["reason"]
             info.update(ginfo)
             if reason:
@@ -425,10 +563,9 @@ class MagnetizationSolver:
         if not np.all(np.isfinite(h)):  # belt and braces: never hand NaN to the SPH
             h = b / (1.0 + chi / 3.0)
             info.update(converged=False, reason=(info["reason"] + "; non-finite H replaced").strip("; "))
-        self._store(n, np.ascontiguousarray(h, dtype=np.float32), float(chi))
-        self._h_prev = h.copy()
-        self._b_prev = b.copy()
-        self._n_prev = n
+        if n:
+            self._store(n, np.ascontiguousarray(h, dtype=np.float64), float(chi))
+        self._warm = (np.array(h, dtype=float), b.copy())
         info["seconds"] = time.perf_counter() - t0
         self.last_info = info
         return info
@@ -440,17 +577,22 @@ class MagnetizationSolver:
         magnets.fill_external(x_field, int(n), self._h_ext)
         return self.solve(x_field, n, self._h_ext, volume, chi, spacing, **kwargs)
 
+    def field_numpy(self, n=None):
+        """H (n,3) of the last solve as float64 numpy (the float32 field the SPH reads)."""
+        n = self.n if n is None else int(n)
+        return self.H.to_numpy()[:n].astype(float)
+
     def _fixed_point(self, b, x0, chi, tol, max_iter, use_cut, callback):
         """The paper's iteration, Clausius-Mossotti form: H <- (H_ext + T m(H)) / (1 + chi/3)."""
-        bnorm = float(np.linalg.norm(b)) or 1.0
+        bnorm = _norm(b.ravel()) or 1.0
         h = x0.copy()
         best_h, best_res = h.copy(), np.inf
         res = np.inf
-        info = dict(iterations=0, matvecs=0, converged=False, reason="")
+        info = dict(iterations=0, matvecs=0, converged=False, reason="", residual_kind="true")
         for it in range(max_iter + 1):
             p = self.dipole_sum(h, use_cut)
             info["matvecs"] += 1
-            res = float(np.linalg.norm(b - ((1.0 + chi / 3.0) * h - p))) / bnorm
+            res = _norm((b - ((1.0 + chi / 3.0) * h - p)).ravel()) / bnorm
             if not np.isfinite(res):
                 info["reason"] = "non-finite residual (diverged)"
                 break
@@ -479,29 +621,15 @@ class MagnetizationSolver:
 _SOLVERS: dict = {}
 
 
-def _solver_for(n: int) -> MagnetizationSolver:
-    """One cached solver per power-of-two size (each new instance compiles its kernels)."""
+def solver_for(n: int) -> MagnetizationSolver:
+    """A cached solver for n particles: one per power-of-two size (each new instance compiles
+    its kernels). Shared: its warm start is whatever the last user left (see ``reset``)."""
     backend.init("auto")
     cap = max(256, 1 << (max(n, 1) - 1).bit_length())
     if cap not in _SOLVERS:
         _SOLVERS[cap] = MagnetizationSolver(cap)
     return _SOLVERS[cap]
 
-
-def _stage(solver, positions, h_ext):
-    x = np.asarray(positions, float).reshape(-1, 3)
-    n = len(x)
-    b = np.broadcast_to(np.asarray(h_ext, float), x.shape)
-    if solver._x_in is None:
-        solver._x_in = ti.Vector.field(3, ti.f32, shape=solver.n_max)
-        solver._h_in = ti.Vector.field(3, ti.f32, shape=solver.n_max)
-    xs = np.zeros((solver.n_max, 3), np.float32)
-    hs = np.zeros((solver.n_max, 3), np.float32)
-    xs[:n] = x
-    hs[:n] = b
-    solver._x_in.from_numpy(xs)
-    solver._h_in.from_numpy(hs)
-    return n
 
 
 def solve_magnetization(
@@ -524,17 +652,17 @@ def solve_magnetization(
     defaults to ``particle_volume ** (1/3)`` (also the default smoothing length; the
     neighbours cutoff defaults to 2 spacings). If the solve does not converge a warning is
     issued and the best iterate is returned; ``return_info=True`` returns ``(H, info)``.
+    ``warm_start=True`` starts from the cached solver's last solution of the same size.
     """
-    solver = _solver_for(len(np.asarray(positions).reshape(-1, 3)))
-    n = _stage(solver, positions, h_ext)
+    x = np.asarray(positions, float).reshape(-1, 3)
+    n = len(x)
+    solver = solver_for(n)
     s = float(particle_volume) ** (1.0 / 3.0) if spacing is None else float(spacing)
-    if not warm_start:
-        solver._n_prev = -1
     info = solver.solve(
-        solver._x_in, n, solver._h_in, particle_volume, chi, s, method, tol, max_iter,
+        x, n, h_ext, particle_volume, chi, s, method, tol, max_iter,
         warm_start=warm_start, smoothing=smoothing, cutoff=cutoff,
     )
-    h = solver.H.to_numpy()[:n].astype(float)
+    h = solver.field_numpy(n)
     if not info["converged"]:
         warnings.warn(
             f"magnetization ({method}, chi={chi}) not converged: residual {info['residual']:.3e}"
@@ -575,9 +703,8 @@ def convergence_history(
             reference = solve_magnetization(x, volume, chi, b, "krylov", 3e-7, 500, s, smoothing=smoothing)
     ref = np.asarray(reference, float)
     ref_rms = float(np.sqrt(np.mean(np.sum(ref**2, axis=1)))) or 1.0
-    solver = _solver_for(len(x))
-    n = _stage(solver, x, b)
-    solver._n_prev = -1
+    solver = solver_for(len(x))
+    n = len(x)
     rows = []
     bnorm = float(np.linalg.norm(b)) or 1.0
     clock = dict(start=time.perf_counter(), paused=0.0)
@@ -592,11 +719,11 @@ def convergence_history(
         rows.append(dict(iteration=it, seconds=elapsed, residual=res, rmse_vs_reference=rmse))
         clock["paused"] += time.perf_counter() - t_in
 
-    solver._setup(solver._x_in, n, volume, chi, s, smoothing, cutoff)
+    solver.configure(x, n, volume, chi, s, smoothing, cutoff)
     record(0, b / (1.0 + chi / 3.0))
     clock.update(start=time.perf_counter(), paused=0.0)
     solver.solve(
-        solver._x_in, n, solver._h_in, volume, chi, s, method, tol, max_iter,
+        x, n, b, volume, chi, s, method, tol, max_iter,
         warm_start=False, smoothing=smoothing, cutoff=cutoff, callback=lambda it, hk, est: record(it, hk),
     )
     return rows

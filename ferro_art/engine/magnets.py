@@ -376,35 +376,33 @@ class MagnetSet:
         if len(on) > self.max_magnets:
             raise ValueError(f"{len(on)} magnets on, MagnetSet holds {self.max_magnets}")
         n = self.max_magnets
-        kind = np.zeros(n, np.int32)
-        pos = np.zeros((n, 3), np.float32)
-        dirn = np.zeros((n, 3), np.float32)
-        dirn[:, 2] = 1.0
-        strength = np.zeros(n, np.float32)
-        length = np.zeros(n, np.float32)
-        radius = np.ones(n, np.float32)
-        core = np.full(n, MIN_CORE, np.float32)
+        # one float32 table, one kernel launch (seven from_numpy uploads cost ~2 ms a step when
+        # a keyframed magnet moves): kind, position, direction, strength, length, radius, core
+        tab = np.zeros((n, 11), np.float32)
+        tab[:, 6] = 1.0  # direction z for unused slots
+        tab[:, 9] = 1.0  # radius
+        tab[:, 10] = MIN_CORE
         for k, st in enumerate(on):
             if st.type not in KINDS:
                 raise ValueError(f"unknown magnet type {st.type!r}")
             u = np.asarray(st.direction, float)
             u = u / np.linalg.norm(u)
-            kind[k] = KINDS[st.type]
-            pos[k] = st.position
-            dirn[k] = u
-            strength[k] = st.strength * (st.turns if st.type == "coil" else 1)
-            length[k] = st.length
-            radius[k] = st.radius
-            core[k] = core_radius(st)
-        self.kind.from_numpy(kind)
-        self.pos.from_numpy(pos)
-        self.dirn.from_numpy(dirn)
-        self.strength.from_numpy(strength)
-        self.length.from_numpy(length)
-        self.radius.from_numpy(radius)
-        self.core.from_numpy(core)
-        self.count[None] = len(on)
+            tab[k] = (KINDS[st.type], *st.position, *u, st.strength * (st.turns if st.type == "coil" else 1),
+                      st.length, st.radius, core_radius(st))
+        self._upload(tab, len(on))
         self.states = states
+
+    @ti.kernel
+    def _upload(self, tab: ti.types.ndarray(dtype=ti.f32, ndim=2), count: ti.i32):
+        for k in range(self.max_magnets):
+            self.kind[k] = ti.cast(tab[k, 0], ti.i32)
+            self.pos[k] = ti.Vector([tab[k, 1], tab[k, 2], tab[k, 3]])
+            self.dirn[k] = ti.Vector([tab[k, 4], tab[k, 5], tab[k, 6]])
+            self.strength[k] = tab[k, 7]
+            self.length[k] = tab[k, 8]
+            self.radius[k] = tab[k, 9]
+            self.core[k] = tab[k, 10]
+        self.count[None] = count
 
     @ti.func
     def _h_one(self, k, x):

@@ -18,8 +18,16 @@ keyframe), magnetization re-solved every k-th step (k = 1, 2, 4, 8, 16) from the
 each step the H the step used is compared against a freshly converged H at the same positions;
 wall time per step; also the error if a kept H followed the external field (H - H_ext kept).
 
-CSV columns (``CSV_COLUMNS``): study (convergence | every), n, chi, method, every (k), step,
-iteration, seconds (since the solve's start | wall time of the step), residual, rmse (relative).
+Study 3 ("tol"): the same at the preset's k for several solver tolerances (``--tols``): products
+per solve against the error of the H each step used.
+
+CSV columns (``CSV_COLUMNS``): study (convergence | every | tol), n, chi, method, every (k), step,
+iteration, seconds (since the solve's start | wall time of the step), residual, rmse (relative),
+tol (the stage's solver tolerance), matvecs (all-pairs products of the step's solve).
+
+Every solver is driven through the public API of ``ferro_art.engine.magnetization``
+(``solver_for``, ``MagnetizationSolver.configure / dipole_sum / solve / reset / warm_state /
+set_warm_start``) and of the magnetics stage (``reset``, ``update_field``, ``last_info``).
 
 Imports nothing heavy at import time (the CLI lists the report kinds by importing them).
 """
@@ -28,7 +36,7 @@ import os
 import time
 
 CSV_COLUMNS = (
-    "study", "n", "chi", "method", "every", "step", "iteration", "seconds", "residual", "rmse",
+    "study", "n", "chi", "method", "every", "step", "iteration", "seconds", "residual", "rmse", "tol", "matvecs",
 )
 # convergence study: the methods and how they are labelled in the table / plot
 METHODS = (
@@ -47,6 +55,8 @@ EVERY_OK = 0.01  # largest relative RMS error of H for choosing k, for accuracy 
 EVERY_VISUAL = 0.05  # ... for the picture (spike amplitude and criterion move by the same fraction)
 FOLLOW = "kept_minus_ext_plus_ext"  # every-k rows of the H_ext-refreshing variant
 FALLBACK_SPEED = 0.0042  # m/s: the default preset's magnet speed (33.5 mm in 8 s)
+TOLS = "1e-4,3e-4,1e-3,3e-3,1e-2"  # solver tolerances of study 3 (at the preset's k)
+TOL_SLACK = 1.05  # study 3 recommends the cheapest tol whose mean and max error stay within 5 % of the tightest's
 
 
 def add_arguments(parser):
@@ -56,6 +66,7 @@ def add_arguments(parser):
     parser.add_argument("--chis", default="", help="susceptibilities (default: the preset's, 0.01 and 5)")
     parser.add_argument("--every", default="1,2,4,8,16", help="re-solve intervals k for the every-k study")
     parser.add_argument("--steps", type=int, default=48, help="SPH steps per k in the every-k study")
+    parser.add_argument("--tols", default=TOLS, help="solver tolerances for the tolerance study (at the preset's k)")
     parser.add_argument("--warm-steps", type=int, default=200,
                         help="SPH steps (preset's k) before the every-k study, for the fluid to respond to the field")
     parser.add_argument("--max-iter", type=int, default=40, help="iterations per method in the convergence study")
@@ -117,18 +128,13 @@ def scaled_scene(scene, n_target):
 
 def _history(solver, x, b, chi, volume, spacing, ref, method, max_iter, x0=None):
     """Iterates of one solve: rows (iteration, seconds, residual, rmse vs ref); the cost of
-    measuring the error is kept out of the wall time."""
+    measuring the error is kept out of the wall time. ``x0``: the initial guess (a warm start);
+    None: the cold start (the solver's own warm start is reset first)."""
     import numpy as np
 
-    from ferro_art.engine import magnetization as mz
-
-    n = mz._stage(solver, x, b)
-    warm = x0 is not None
-    if warm:
-        solver._h_prev, solver._n_prev = np.asarray(x0, float).copy(), n
-    else:
-        solver._n_prev = -1
-    h0 = x0 if warm else b / (1.0 + chi / 3.0)
+    n = len(x)
+    solver.reset()
+    h0 = b / (1.0 + chi / 3.0) if x0 is None else np.asarray(x0, float)
     rows = [dict(iteration=0, seconds=0.0, residual=float("nan"), rmse=_rel_rms(h0, ref))]
     clock = dict(start=0.0, paused=0.0)
 
@@ -140,12 +146,12 @@ def _history(solver, x, b, chi, volume, spacing, ref, method, max_iter, x0=None)
         clock["paused"] += time.perf_counter() - t_in
 
     clock["start"] = time.perf_counter()
-    info = solver.solve(solver._x_in, n, solver._h_in, volume, chi, spacing, method, RUN_TOL, max_iter,
-                        warm_start=warm, callback=record)
+    info = solver.solve(x, n, b, volume, chi, spacing, method, RUN_TOL, max_iter, warm_start=False,
+                        callback=record, x0=x0)
     rows[-1]["residual"] = info["residual"]  # the solver's own (true) residual at the end
     # the returned H is the best iterate (fixed point: never a diverged one; for a converged
     # solve it is the last iterate)
-    info["rmse_returned"] = _rel_rms(solver.H.to_numpy()[:n].astype(float), ref)
+    info["rmse_returned"] = _rel_rms(solver.field_numpy(n), ref)
     return rows, info
 
 
@@ -180,9 +186,8 @@ def convergence_study(scene, sizes, chis, max_iter, diverge_max_n, log):
         vol = s**3
         b1 = mg.external_field(st1, x)
         b0 = mg.external_field(st0, x)
-        solver = mz._solver_for(n)
-        mz._stage(solver, x, b1)
-        solver._setup(solver._x_in, n, vol, 1.0, s, None, None)
+        solver = mz.solver_for(n)
+        solver.configure(x, n, vol, 1.0, s)
         solver.dipole_sum(b1), solver.dipole_sum(b1, True)  # compile both products before timing
         t = time.perf_counter()
         solver.dipole_sum(b1)
@@ -223,8 +228,10 @@ def convergence_study(scene, sizes, chis, max_iter, diverge_max_n, log):
     return rows, summary, dict(shift=shift, every=every, dt=dt, t1=t1)
 
 
-def every_study(scene, ks, steps, warm_steps, log):
-    """Rows of the every-k study and a summary per k (one simulation, its state restored for each k)."""
+def every_study(scene, ks, steps, warm_steps, log, tols=()):
+    """Rows of the every-k study and a summary per k; then, at the preset's k, the same for each
+    solver tolerance in ``tols``. One simulation: its state, and the stage's warm start, restored
+    to the same snapshot for every run. Returns (rows, every_summary, tol_summary, meta)."""
     import numpy as np
 
     from ferro_art.engine.magnetization import MagnetizationSolver
@@ -243,9 +250,8 @@ def every_study(scene, ks, steps, warm_steps, log):
     base_cfg = stage.cfg
     for _ in range(warm_steps):
         sim.step()
-    stage.cfg = with_changes(base_cfg, every=1)
     snap = dict(x=p.x.to_numpy(), v=p.v.to_numpy(), k=p.k.to_numpy(), kv=p.kv.to_numpy(),
-                time=sim.time, dt=sim.dt, steps=sim.steps)
+                time=sim.time, dt=sim.dt, steps=sim.steps, warm=stage.solver.warm_state())
     rec = {}
     orig = stage.update_field
     x_last = {}
@@ -255,8 +261,8 @@ def every_study(scene, ks, steps, warm_steps, log):
         orig(states)
         t = time.perf_counter()
         info = fresh.solve(p.x, n, stage.h_ext, p.V0, chi, p.spacing, "krylov", RUN_TOL, 300, warm_start=True)
-        h_fresh = fresh.H.to_numpy()[:n].astype(float)
-        h_used = stage.solver.H.to_numpy()[:n].astype(float)
+        h_fresh = fresh.field_numpy(n)
+        h_used = stage.solver.field_numpy(n)
         h_ext = stage.h_ext.to_numpy()[:n].astype(float)
         if solving:
             rec["h_ext_solve"] = h_ext
@@ -270,22 +276,33 @@ def every_study(scene, ks, steps, warm_steps, log):
         x_last["x"] = x_now
         rec.update(rmse=_rel_rms(h_used, h_fresh), rmse_follow=_rel_rms(h_follow, h_fresh), moved=moved / p.spacing,
                    iterations=int(stage.last_info.get("iterations", 0)) if solving else 0,
+                   matvecs=int(stage.last_info.get("matvecs", 0)) if solving else 0, solving=solving,
                    residual=float(stage.last_info.get("residual", float("nan"))),
                    fresh_converged=bool(info["converged"]), extra=time.perf_counter() - t)
 
+    def restore(cfg):
+        p.x.from_numpy(snap["x"])
+        p.v.from_numpy(snap["v"])
+        p.k.from_numpy(snap["k"])
+        p.kv.from_numpy(snap["kv"])
+        sim.time, sim.dt, sim.steps = snap["time"], snap["dt"], snap["steps"]
+        stage.cfg = cfg
+        # every run starts from the snapshot's warm start, not from the previous run's last solve
+        stage.reset()
+        if snap["warm"] is not None:
+            stage.solver.set_warm_start(snap["warm"]["h"], snap["warm"]["h_ext"])
+        fresh.reset()
+        x_last.clear()
+        sim.profile = True  # the stage's own wall times (stage.timings), synchronised
+
     stage.update_field = patched
-    rows, summary = [], []
+    rows, every_sum, tol_sum = [], [], []
+    runs = [("every", int(k), float(base_cfg.tol)) for k in ks]
+    runs += [("tol", int(base_cfg.every), float(t)) for t in tols]
     try:
-        for k in ks:
-            p.x.from_numpy(snap["x"])
-            p.v.from_numpy(snap["v"])
-            p.k.from_numpy(snap["k"])
-            p.kv.from_numpy(snap["kv"])
-            sim.time, sim.dt, sim.steps = snap["time"], snap["dt"], snap["steps"]
-            stage.cfg = with_changes(base_cfg, every=int(k))
-            stage.calls = 0
-            errs, errs_f, secs, its, mv = [], [], [], [], []
-            x_last.clear()
+        for study, k, tol in runs:
+            restore(with_changes(base_cfg, every=k, tol=tol))
+            errs, errs_f, secs, its, mv, mvs, solve_errs = [], [], [], [], [], [], []
             for i in range(steps):
                 t = time.perf_counter()
                 sim.step()
@@ -295,21 +312,34 @@ def every_study(scene, ks, steps, warm_steps, log):
                 mv.append(rec["moved"])
                 secs.append(wall)
                 its.append(rec["iterations"])
-                rows.append(dict(study="every", n=n, chi=chi, method=base_cfg.method, every=k, step=i,
-                                 iteration=rec["iterations"], seconds=wall, residual=rec["residual"], rmse=rec["rmse"]))
-                rows.append(dict(study="every", n=n, chi=chi, method=FOLLOW, every=k, step=i,
-                                 iteration=rec["iterations"], seconds=wall, residual=rec["residual"], rmse=rec["rmse_follow"]))
+                mvs.append(rec["matvecs"])
+                if rec["solving"]:
+                    solve_errs.append(rec["rmse_follow"])
+                common = dict(study=study, n=n, chi=chi, every=k, tol=tol, step=i, iteration=rec["iterations"],
+                              matvecs=rec["matvecs"], seconds=wall, residual=rec["residual"])
+                if study == "every":
+                    rows.append(dict(common, method=base_cfg.method, rmse=rec["rmse"]))
+                rows.append(dict(common, method=FOLLOW, rmse=rec["rmse_follow"]))
             e = np.asarray(errs)
             ef = np.asarray(errs_f)
-            summary.append(dict(every=k, mean=float(e.mean()), max=float(e.max()), p95=float(np.percentile(e, 95)),
-                                ms=1e3 * float(np.median(secs)), ms_mean=1e3 * float(np.mean(secs)),
-                                iterations=float(np.sum(its)) / steps, mean_follow=float(ef.mean()),
-                                max_follow=float(ef.max()), moved=float(np.mean(mv[1:])) if len(mv) > 1 else 0.0))
-            log(f"  k={k:3d}: rmse mean {e.mean():.2e} max {e.max():.2e}, {summary[-1]['ms_mean']:.0f} ms/step mean")
+            solves = max(1, stage.solves)
+            mag_ms = 1e3 * sum(stage.timings.get(key, 0.0) for key in ("h_ext", "solve", "refresh", "kelvin")) / steps
+            row = dict(every=k, tol=tol, mean=float(e.mean()), max=float(e.max()), p95=float(np.percentile(e, 95)),
+                       ms=1e3 * float(np.median(secs)), ms_mean=1e3 * float(np.mean(secs)),
+                       iterations=float(np.sum(its)) / steps, mean_follow=float(ef.mean()),
+                       max_follow=float(ef.max()), moved=float(np.mean(mv[1:])) if len(mv) > 1 else 0.0,
+                       matvecs_step=float(np.sum(mvs)) / steps, matvecs_solve=float(np.sum(mvs)) / solves,
+                       solve_err=float(np.mean(solve_errs)) if solve_errs else float("nan"),
+                       mag_ms=mag_ms, sph_ms=1e3 * float(np.mean(secs)) - mag_ms)
+            (every_sum if study == "every" else tol_sum).append(row)
+            log(f"  {study} k={k:3d} tol={tol:.0e}: rmse (stage) mean {ef.mean():.2e} max {ef.max():.2e}, "
+                f"{row['matvecs_solve']:.2f} products/solve, {row['ms_mean']:.0f} ms/step mean")
     finally:
         stage.update_field = orig
-    return rows, summary, dict(n=n, chi=chi, method=base_cfg.method, tol=base_cfg.tol, t_start=snap["time"],
-                               warm_steps=warm_steps, steps=steps)
+        sim.profile = False
+    return rows, every_sum, tol_sum, dict(n=n, chi=chi, method=base_cfg.method, tol=base_cfg.tol,
+                                          every=int(base_cfg.every), t_start=snap["time"],
+                                          warm_steps=warm_steps, steps=steps)
 
 
 # --------------------------------------------------------------------------------------
@@ -406,7 +436,43 @@ def _fmt(v, f="{:.2e}"):
     return "never" if v is None else f.format(v)
 
 
-def write_markdown(path, cmd, preset, note, conv_sum, conv_meta, every_sum, every_meta, chis, elapsed, capped):
+def _tol_section(tol_sum, meta):
+    """Markdown lines of study 3: the solver tolerance at the preset's k."""
+    from ferro_art.engine.magnetization import TRUE_RESIDUAL_TOL
+
+    k = meta["every"]
+    rows = sorted(tol_sum, key=lambda r: r["tol"])
+    tight = rows[0]
+    L = ["", f"## 3. Solver tolerance at the preset's k = {k}", "",
+         f"The same state and {meta['steps']} steps with `magnetization.every = {k}` and the solve's relative residual "
+         "tolerance `magnetization.tol` varied (each run from the same warm start). Error: the H each step used (the "
+         f"stage's) against the fresh solve (tol {RUN_TOL:g}), over all steps and on the solve steps alone (the "
+         "solve's own error). Products: all-pairs products per solve, the initial residual plus one per Krylov "
+         f"iteration (for tol >= {TRUE_RESIDUAL_TOL:g} a converged solve is not confirmed by one more product: "
+         "GMRES's residual estimate differs from the true one by the float32 product's rounding only).", "",
+         "| tol | products / solve | products / step | mean RMSE | max RMSE | mean RMSE on solve steps | wall ms / step (mean) | magnetics ms / step | SPH ms / step | magnetics / SPH |",
+         "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        L.append(f"| {r['tol']:.0e} | {r['matvecs_solve']:.2f} | {r['matvecs_step']:.2f} | {r['mean_follow']:.1e} | "
+                 f"{r['max_follow']:.1e} | {r['solve_err']:.1e} | {r['ms_mean']:.0f} | {r['mag_ms']:.1f} | "
+                 f"{r['sph_ms']:.1f} | {r['mag_ms'] / max(r['sph_ms'], 1e-9):.2f} |")
+    ok = [r for r in rows if r["max_follow"] <= TOL_SLACK * tight["max_follow"]
+          and r["mean_follow"] <= TOL_SLACK * tight["mean_follow"]] or [tight]
+    fewest = min(r["matvecs_solve"] for r in ok)
+    best = min((r for r in ok if r["matvecs_solve"] <= fewest + 0.05), key=lambda r: r["tol"])
+    L += ["", f"Between solves the error is the lag of the kept field (study 2), not the solve. Of the tolerances whose "
+          f"mean and max error stay within {100 * (TOL_SLACK - 1):.0f} % of the tightest one's, the cheapest (fewest "
+          "products per solve; of equally cheap ones the tightest) is **tol = "
+          f"{best['tol']:.0e}** ({best['matvecs_solve']:.2f} products per solve against {tight['matvecs_solve']:.2f} at "
+          f"{tight['tol']:.0e}; mean error {best['mean_follow']:.1e} against {tight['mean_follow']:.1e}, max "
+          f"{best['max_follow']:.1e} against {tight['max_follow']:.1e}; on the solve steps {best['solve_err']:.1e}). "
+          "The magnetics and SPH columns split the step's wall time: the magnetics stage's own synchronised times "
+          "(H_ext, solve, refresh, Kelvin force), the SPH the rest of the step.", ""]
+    return L
+
+
+def write_markdown(path, cmd, preset, note, conv_sum, conv_meta, every_sum, every_meta, chis, elapsed, capped,
+                   tol_sum=()):
     labels = dict(METHODS)
     L = [f"# Magnetization solvers: error against iterations and wall time ({preset})", "",
          "Regenerate with:", "", "```", cmd, "```", "",
@@ -488,17 +554,20 @@ def write_markdown(path, cmd, preset, note, conv_sum, conv_meta, every_sum, ever
           f"t = {every_meta['t_start']:.3f} s (near the last keyframe: the magnet is near and moving), "
           f"{every_meta['warm_steps']} steps with the preset's k (the lattice relaxes, the fluid responds to the "
           "field), then for each k the same "
-          f"state, {every_meta['steps']} steps with `magnetization.every = k`. At every step the H the step "
+          f"state, {every_meta['steps']} steps with `magnetization.every = k`; every run starts from the same "
+          "warm start (the stage's at that state: reset, then restored), not from the previous run's last solve. "
+          "At every step the H the step "
           "used (solved this step or kept from the last solve) is compared with a fresh Krylov solve "
           f"(tol {RUN_TOL:g}) at the same positions and magnet. Wall time per step excludes that check.", "",
           "Two ways of using the kept solution between solves, on the same trajectory: the stage's (keep "
           "the particles' own field H - H_ext of the last solve and add the current H_ext: the columns "
           "'stage'), and keeping the whole H of the last solve (the first RMSE columns).", "",
-          "| k | mean RMSE, whole H kept | 95th pct | max | solver iterations / step | wall ms / step (mean) | (median) | mean RMSE, stage | max RMSE, stage | RMS motion / step [spacings] |",
-          "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+          "| k | mean RMSE, whole H kept | 95th pct | max | solver iterations / step | products / step | wall ms / step (mean) | (median) | magnetics / SPH | mean RMSE, stage | max RMSE, stage | RMS motion / step [spacings] |",
+          "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in every_sum:
         L.append(f"| {r['every']} | {r['mean']:.1e} | {r['p95']:.1e} | {r['max']:.1e} | {r['iterations']:.2f} | "
-                 f"{r['ms_mean']:.0f} | {r['ms']:.0f} | {r['mean_follow']:.1e} | {r['max_follow']:.1e} | {r['moved']:.3f} |")
+                 f"{r['matvecs_step']:.2f} | {r['ms_mean']:.0f} | {r['ms']:.0f} | {r['mag_ms'] / max(r['sph_ms'], 1e-9):.2f} | "
+                 f"{r['mean_follow']:.1e} | {r['max_follow']:.1e} | {r['moved']:.3f} |")
     def largest(limit, key="max"):
         ok = [r for r in every_sum if r[key] <= limit]
         return max(ok, key=lambda r: r["every"]) if ok else min(every_sum, key=lambda r: r["every"])
@@ -533,6 +602,8 @@ def write_markdown(path, cmd, preset, note, conv_sum, conv_meta, every_sum, ever
               "comes from the particles' rearrangement, not from the magnet's motion. The particles move "
               f"{s8['moved']:.3f} spacings per step (RMS) and the pair coupling at one spacing goes as 1/r^3, so "
               "the near-neighbour part of each particle's field changes by a few per cent in a few steps."]
+    if tol_sum:
+        L += _tol_section(tol_sum, every_meta)
     with open(path, "w") as f:
         f.write("\n".join(L) + "\n")
 
@@ -579,10 +650,13 @@ def run(args) -> int:
 
     log(f"convergence study: sizes {sizes}, chi {chis}")
     conv_rows, conv_sum, conv_meta = convergence_study(scene, sizes, chis, max_iter, int(args.diverge_max_n), log)
-    log(f"every-k study: k {ks}, {steps} steps")
-    every_rows, every_sum, every_meta = every_study(scene, ks, steps, warm_steps, log)
+    tols = [float(scene.magnetization.tol), 1e-3] if quick else [float(t) for t in str(args.tols).split(",") if t.strip()]
+    tols = sorted(set(tols))
+    log(f"every-k study: k {ks}, {steps} steps; tolerance study: tol {tols}")
+    every_rows, every_sum, tol_sum, every_meta = every_study(scene, ks, steps, warm_steps, log, tols)
     write_csv(os.path.join(args.out, "magnetization.csv"), conv_rows + every_rows)
-    plot(os.path.join(args.out, "magnetization.png"), conv_rows, every_rows, chis, plt)
+    plot(os.path.join(args.out, "magnetization.png"), conv_rows, [r for r in every_rows if r["study"] == "every"],
+         chis, plt)
     cmd = "ferro-art report magnetization " + " ".join(
         [args.preset, "--out", args.out] + (["--quick"] if quick else [f"--sizes {args.sizes}"])
         + ([f"--chis {args.chis}"] if args.chis else []))
@@ -592,6 +666,6 @@ def run(args) -> int:
         capped = (f"chi = {CHI_DIVERGE:g} runs only up to N = {args.diverge_max_n} (it is there to show the fixed "
                   "point's divergence, which does not depend on N; it saves CPU time at the largest N).")
     write_markdown(os.path.join(args.out, "magnetization.md"), cmd, args.preset, note, conv_sum, conv_meta,
-                   every_sum, every_meta, chis, time.perf_counter() - t_all, capped)
+                   every_sum, every_meta, chis, time.perf_counter() - t_all, capped, tol_sum)
     log(f"wrote {args.out}/magnetization.csv, .png, .md in {time.perf_counter() - t_all:.0f} s")
     return 0

@@ -106,7 +106,7 @@ SCHEMA = Section(
     {
         "version": Key("int", REQUIRED, "preset format version", lo=1, hi=1),
         "name": Key("str", "", "human-readable name"),
-        "seed": Key("int", 0, "seed for the initial jitter; same preset + seed + arch -> same run", lo=0, hi=2**31 - 1),
+        "seed": Key("int", 0, "seed for the initial jitter; same preset + seed + arch on one machine -> same run", lo=0, hi=2**31 - 1),
         "container": Section(
             {
                 "size": _vec(REQUIRED, "inner size of the box container; its floor's corner is the origin", 1e-4, 100),

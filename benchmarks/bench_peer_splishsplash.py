@@ -38,7 +38,7 @@ adds the estimator's own wall, the same for both codes: solid of rest density be
 box [0, box]^3, Phi(d) = the kernel integrated over the half space beyond a plane at distance d
 (numerical quadrature of cubic_np, summed over the six faces), times one gamma chosen so that a flat
 lattice resting on the floor (first layer half a spacing up, as both codes sample it) reads rho0.
-(Not either code's wall: ferro-art's wall model is being rewritten, and the peer's is its own.)
+(Not either code's wall: each code has its own model, and the estimator must favour neither.)
 
 Walls of the peer (``--peer-boundary``): ``volmap`` Bender et al. 2019 volume maps (its default) or
 ``densmap`` Koschier & Bender 2017 density maps, the mesh being the box [0, box] itself; ``akinci``:
@@ -593,9 +593,8 @@ def main(argv=None):
           "the box (enforce_container), no density pressure below 8 neighbours, no divergence pressure below 20 "
           "neighbours or rho < 0.999 rho0 (peer: below 20 neighbours); "
           "walls: peer per --peer-boundary (maps: precomputed on a grid over the box, particles: its own "
-          "triangle sampling of the mesh), ours whatever this checkout's engine has (a 'boundary particles' "
-          "count above 0: the old Akinci particle layer; 0: the new density-map walls) times a gamma that calibrates on fluid resting on the floor "
-          "(1.0 in this scene, which starts in the air); "
+          "triangle sampling of the mesh), ours engine/walls.py's density map of the box (the fluid's image, steepened), times a gamma "
+          "that calibrates on fluid resting on the floor (1.0 in this scene, which starts in the air); "
           "CFL -- peer 0.5*0.4*2r/|v + a dt| = 0.2 dx/v, ours 0.4*h/v = 0.8 dx/v plus an acceleration limit; "
           "kernels: peer tabulated cubic spline, ours analytic cubic, h = 2 dx in both; viscosity: same formula, "
           "peer boundary term rho0 V_b/rho_i, ours V_b; peer float32 (real_bytes 4), ours float32")

@@ -1,7 +1,8 @@
 """ferro-art command line: one small function per subcommand, no physics here.
 
-Exit codes: 0 ok, 2 bad input (preset, flags, files), 3 the simulation stopped (NaN, dt collapse),
-130 interrupted (what was written so far is kept and playable).
+Exit codes: 0 ok, 2 bad input (preset, flags, files), 3 the simulation stopped (NaN, dt collapse,
+or with --strict a health warning: engine/health.py), 130 interrupted (what was written so far is
+kept and playable).
 """
 import argparse
 import signal
@@ -27,6 +28,13 @@ def _on_signal(signum, frame):
     raise Interrupted(signal.Signals(signum).name)
 
 
+def _health(scene):
+    """The run's health monitor; its summary is printed when the command ends, however it ends."""
+    from .engine.health import HealthMonitor
+
+    return HealthMonitor(scene)
+
+
 def cmd_simulate(args) -> int:
     scene = load_preset(args.preset)
     from .run.offline import simulate_to_frames
@@ -34,7 +42,12 @@ def cmd_simulate(args) -> int:
     out = Path(args.out)
     fps = args.fps if args.fps else (scene.render.fps if scene.render else 30.0)
     seconds = args.seconds if args.seconds is not None else (scene.output.seconds if scene.output else 2.0)
-    n = simulate_to_frames(scene, out, seconds=seconds, fps=fps, arch=args.arch, fmt=args.format)
+    health = _health(scene)
+    try:
+        n = simulate_to_frames(scene, out, seconds=seconds, fps=fps, arch=args.arch, fmt=args.format,
+                               health=health, strict=args.strict)
+    finally:
+        print(health.summary(), file=sys.stderr)
     print(f"wrote {n} frames to {out}", file=sys.stderr)
     return 0
 
@@ -62,7 +75,12 @@ def cmd_render(args) -> int:
         frames = max(1, int(round(seconds * fps)))
     out = args.out or (scene.output.path if scene.output and scene.output.path else f"out/{Path(args.preset).stem}.mp4")
     w, h = args.size if args.size else (None, None)
-    n = render_to_video(scene, out, frames, fps, width=w, height=h, arch=args.arch, export=args.export, still=args.still)
+    health = _health(scene)
+    try:
+        n = render_to_video(scene, out, frames, fps, width=w, height=h, arch=args.arch, export=args.export, still=args.still,
+                            health=health, strict=args.strict)
+    finally:
+        print(health.summary(), file=sys.stderr)
     print(f"wrote {n} frames to {out}", file=sys.stderr)
     return 0
 
@@ -121,6 +139,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="out/frames", help="output directory (default: out/frames)")
     s.add_argument("--format", choices=("npz", "ply"), default="npz", help="frame file format")
     s.add_argument("--arch", choices=ARCH_CHOICES, default="auto")
+    s.add_argument("--strict", action="store_true",
+                   help="a health warning (speed or kinetic energy above what the scene can supply, magnetization "
+                        "not converging) stops the run with exit code 3, keeping the frames written so far")
     s.set_defaults(func=cmd_simulate)
 
     r = sub.add_parser("render", help="render a preset offline to MP4 (H.264) or a PNG sequence")
@@ -136,6 +157,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write per frame: particles (PLY), the surface mesh (OBJ, without the procedural spikes), or both")
     r.add_argument("--still", default=None, metavar="PNG", help="also save the last frame as a PNG")
     r.add_argument("--arch", choices=ARCH_CHOICES, default="auto")
+    r.add_argument("--strict", action="store_true",
+                   help="a health warning (speed or kinetic energy above what the scene can supply, magnetization "
+                        "not converging) stops the run with exit code 3, keeping the frames written so far")
     r.set_defaults(func=cmd_render)
 
     lv = sub.add_parser("live", help="real-time loop: OSC / audio drive the magnets; stream or preview the picture")

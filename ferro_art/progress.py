@@ -1,4 +1,4 @@
-"""A one-line progress bar on stderr: frames done, simulation rate, ETA."""
+"""A one-line progress bar on stderr: frames done, simulation rate, ETA; warnings on lines of their own."""
 import sys
 import time
 
@@ -30,6 +30,15 @@ class Progress:
         elif done == self.total or int(el) != int(el - self.min_interval):
             self.stream.write(line + "\n")
         self.stream.flush()
+
+    def message(self, text: str) -> None:
+        """A line of its own above the bar (a warning): printed once, the bar redrawn at the next update."""
+        if self.tty:
+            self.stream.write("\r\x1b[K" + text + "\n")
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+        self.last = 0.0
 
     def close(self) -> None:
         if self.tty:

@@ -6,20 +6,22 @@ step:
 
 - no NaN/Inf in positions, velocities, densities (a SimulationError is a clean stop: *failed*);
 - no particle outside the container [0, size];
-- the maximum speed stays below ``speed_bound`` and the kinetic energy below ``energy_bound``:
-  without magnets no energy may appear that was not released as potential energy, so
+- the health monitor of every run (``ferro_art/engine/health.py``, what ``simulate --strict`` stops
+  on): max speed <= max(4 v_ref, 0.5 m/s) with v_ref = sqrt(2 (g H + a_cap L + sigma dA / M)) (free
+  fall over the container height H, the Kelvin cap a_cap = kelvin_force_max g over its longest side L,
+  the surface energy the free surface can release), KE <= 2 (M g H + M a_cap L + sigma dA) + M (0.5 m/s)^2 / 2,
+  and no 10 unconverged magnetization solves in a row;
+- without magnets no energy may appear that was not released as potential energy, so
   KE(t) <= PE(0) - PE(t) + sigma * A0 + 0.02 M |g| Lz (A0: initial fluid surface area, the most
   surface energy surface tension can release; 2 % of the potential energy scale for the
-  discretisation). With magnets the Kelvin acceleration is capped at kelvin_force_max * g, so a
-  particle gains at most (a_cap + |g|) * L (L the container diagonal) per unit mass crossing the box:
-  KE <= M (a_cap + |g|) L. Speeds: free fall (plus the capped Kelvin push) over L from rest,
-  plus twice the capillary wave speed at the particle scale sqrt(2 pi sigma / (rho0 dx)) (what surface
-  tension alone drives): v <= 2 sqrt(2 (a + |g|) L) + 2 v_cap + 0.1 m/s (factor 2: generous, a blow-up
-  detector);
+  discretisation);
 - density error: the mean compression mean(max(rho/rho0 - 1, 0)) over particles with >= 8 fluid
   neighbours (spray and lone particles on a wall are left free by the pressure solver by design) stays below 0.05 after the first
-  10 % of the steps (an initially overlapping scene starts compressed), and the brief's
+  10 % of the steps, at least 20 (an initially overlapping scene starts compressed), and the brief's
   mean |rho/rho0 - 1| (which counts the free-surface deficit, ~0.1-0.7 for small scenes) is reported.
+
+These bounds are blow-up detectors, for any scene. The per-case bounds of the stress cases, within a
+few times what the healthy runs reach, are in tests/test_stability.py.
 
 Nothing heavy is imported at module import time (the CLI lists reports by importing them).
 """
@@ -33,6 +35,7 @@ DEFAULT_DIR = "presets/stress"
 DEFAULT_STEPS = 400
 QUICK_STEPS = 40
 COMPRESSION_BOUND = 0.05  # mean positive density error after the start; DFSPH's own tolerance is 5e-4
+SETTLE_STEPS = 20  # the compression check starts after 10 % of the steps, at least these (an overlap relaxes in ~10)
 ENERGY_DISCRETISATION = 0.02  # of M |g| Lz: SPH energy is not exactly conserved (kernel, clamp)
 
 # What the stress cases showed, printed under the table of the cases present (measured, see the report).
@@ -83,6 +86,25 @@ class CaseResult:
         return {k: d[k] for k in COLUMNS}
 
 
+def _decompression_energy(sim) -> float:
+    """KE the density solve may give a start that is compressed (two overlapping blocks): it removes
+    at most MAX_DECOMPRESSION rho0 per step, so a compressed particle leaves at up to
+    MAX_DECOMPRESSION dx / max_dt; this counts 1/2 m of that speed squared for each particle that
+    starts above rest density (0 for a lattice at rest)."""
+    import numpy as np
+
+    from ..engine.density import compute_density
+    from ..engine.pressure_dfsph import MAX_DECOMPRESSION
+
+    if sim.scene.solver.pressure != "dfsph":
+        return 0.0
+    sim.p.neighbours()
+    compute_density(sim.p)
+    compressed = int((sim.p.rho.to_numpy()[: sim.n] > 1.0 + 0.01).sum())
+    v = MAX_DECOMPRESSION * sim.p.spacing / sim.scene.solver.max_dt
+    return 0.5 * sim.particle_mass * compressed * v * v
+
+
 def _fluid_surface_area(scene):
     """Sum of the fluid blocks' surface areas (an upper bound of the initial free surface)."""
     a = 0.0
@@ -92,8 +114,31 @@ def _fluid_surface_area(scene):
     return a
 
 
-def run_case(source, steps=DEFAULT_STEPS, arch="cpu", name=None) -> CaseResult:
-    """Load and run one stress case (a preset path or dict) for ``steps`` steps, with the checks above."""
+_SIMS: dict = {}  # reuse=True: the last Simulation built per shape (its compiled kernels)
+
+
+def _simulation(scene, arch, reuse):
+    """A Simulation of ``scene``: a new one, or (``reuse``) the last one of the same shape reset to
+    ``scene`` in place (Simulation.reset: no field allocated, no kernel compiled, as a live preset
+    switch) when the scene fits its capacity."""
+    from ..engine.simulation import Simulation, state_shape
+
+    if not reuse:
+        return Simulation(scene, arch=arch)
+    key = (arch, state_shape(scene))
+    sim = _SIMS.get(key)
+    if sim is not None and sim.compatible(scene):
+        sim.reset(scene)
+        return sim
+    sim = _SIMS[key] = Simulation(scene, arch=arch)
+    return sim
+
+
+def run_case(source, steps=DEFAULT_STEPS, arch="cpu", name=None, reuse=False) -> CaseResult:
+    """Load and run one stress case (a preset path or dict) for ``steps`` steps, with the checks above.
+
+    ``reuse``: run on the last Simulation of the same shape, reset to this scene (saves the kernels'
+    compile, seconds per case; the tests use it). ``wall_s`` then leaves the compile out."""
     import numpy as np
 
     from ..scene import PresetError, load_preset
@@ -106,33 +151,32 @@ def run_case(source, steps=DEFAULT_STEPS, arch="cpu", name=None) -> CaseResult:
         res.status, res.reason = "refused", str(e)
         return res
 
-    from ..engine.simulation import Simulation, SimulationError
+    from ..engine.simulation import SimulationError
 
     t0 = time.perf_counter()
     res.requested_max_dt = scene.solver.max_dt
     try:
-        sim = Simulation(scene, arch=arch)
+        sim = _simulation(scene, arch, reuse)
     except SimulationError as e:
         res.status, res.reason = "failed", f"setup: {e}"
         return res
     res.n = sim.n
+    from ..engine.health import HealthMonitor
+
+    monitor = HealthMonitor(scene, n_particles=sim.n)
     size = np.asarray(scene.container.size, float)
     g = float(np.linalg.norm(scene.solver.gravity))
-    diag = float(np.linalg.norm(size))
     mass = sim.particle_mass * sim.n
     has_magnets = bool(scene.magnets)
-    a_cap = scene.magnetization.kelvin_force_max * 9.81 if has_magnets else 0.0
-    # capillary wave speed at the particle scale, sqrt(2 pi sigma / (rho0 dx)): what surface tension alone can drive
-    v_cap = math.sqrt(2 * math.pi * scene.material.surface_tension / (scene.material.rest_density * scene.particles.spacing))
-    res.speed_bound = 2.0 * math.sqrt(2.0 * (a_cap + g) * diag) + 2.0 * v_cap + 0.1
+    res.speed_bound = monitor.bounds.speed
     surface_energy = scene.material.surface_tension * _fluid_surface_area(scene)
-    e_tol = surface_energy + ENERGY_DISCRETISATION * mass * max(g, 9.81) * size[2]
+    e_tol = surface_energy + ENERGY_DISCRETISATION * mass * max(g, 9.81) * size[2] + _decompression_energy(sim)
     pe0 = sim.potential_energy()
 
     dts, limits = [], {}
     vmax = ke_max = err_max = comp_max = 0.0
     bound_seen = 0.0
-    settle = max(1, steps // 10)
+    settle = max(SETTLE_STEPS, steps // 10)
     problem = ""
     for k in range(steps):
         try:
@@ -156,9 +200,9 @@ def run_case(source, steps=DEFAULT_STEPS, arch="cpu", name=None) -> CaseResult:
         ke = sim.kinetic_energy()
         ke_max = max(ke_max, ke)
         if has_magnets:
-            bound = mass * (a_cap + g) * diag
+            bound = monitor.bounds.kinetic_energy
         else:
-            bound = max(pe0 - sim.potential_energy(), 0.0) + e_tol
+            bound = min(max(pe0 - sim.potential_energy(), 0.0) + e_tol, monitor.bounds.kinetic_energy)
         bound_seen = max(bound_seen, bound)
         err_max = max(err_max, float(np.abs(rho - 1.0).mean()))
         # particles inside the fluid (>= 8 fluid neighbours): spray and lone particles on a wall are
@@ -168,10 +212,11 @@ def run_case(source, steps=DEFAULT_STEPS, arch="cpu", name=None) -> CaseResult:
         if k >= settle and full.any():
             comp_max = max(comp_max, float(np.maximum(rho[full] - 1.0, 0.0).mean()))
         # a broken bound is recorded (the first one) but the run goes on, so the table shows how far it went
-        if speed > res.speed_bound and not problem:
-            problem = f"step {k}: max speed {speed:.3g} m/s above the bound {res.speed_bound:.3g} m/s"
+        new = monitor.check(sim)
+        if new and not problem:
+            problem = f"step {k}: {new[0]}"
         if ke > bound and not problem:
-            what = "M (a_cap + g) L" if has_magnets else "PE released + surface energy + 2 %"
+            what = "the health bound" if has_magnets else "PE released + surface energy + 2 %"
             problem = f"step {k}: kinetic energy {ke:.3g} J above {what} = {bound:.3g} J"
     res.wall_s = time.perf_counter() - t0
     res.steps = len(dts)
@@ -238,11 +283,14 @@ def write_outputs(results, out_dir, command, machine):
         "outside the schema (reason = its message, naming the key); **failed** = a check broke or the "
         "engine stopped with a SimulationError (reason says which). Exit code is non-zero if any case failed.",
         "",
-        "Checks after every step (bounds in `ferro_art/report/stability.py`): finite state; every particle in "
-        "the container; max speed <= 2 sqrt(2 (a_cap + g) L) + 2 sqrt(2 pi sigma / (rho0 dx)) + 0.1 m/s; without magnets "
-        "KE <= PE released + sigma A0 + 0.02 M g Lz (no energy from nowhere), with magnets "
-        "KE <= M (a_cap + g) L (a_cap = kelvin_force_max g, L the container diagonal); mean compression "
-        f"mean(max(rho/rho0 - 1, 0)) over particles with >= 8 fluid neighbours <= {COMPRESSION_BOUND} after the first 10 % of steps. "
+        "Checks after every step (bounds in `ferro_art/report/stability.py` and `ferro_art/engine/health.py`): "
+        "finite state; every particle in the container; the health monitor of every run (what `simulate --strict` "
+        "stops on): max speed <= max(4 v_ref, 0.5 m/s), v_ref = sqrt(2 (g H + a_cap L + sigma dA / M)) "
+        "(H the container height along gravity, a_cap = kelvin_force_max g with magnets, L the longest side, "
+        "sigma dA the surface energy the free surface can release), KE <= 2 (M g H + M a_cap L + sigma dA) + "
+        "M (0.5 m/s)^2 / 2, no 10 unconverged magnetization solves in a row; without magnets also "
+        "KE <= PE released + sigma A0 + 0.02 M g Lz (no energy from nowhere); mean compression "
+        f"mean(max(rho/rho0 - 1, 0)) over particles with >= 8 fluid neighbours <= {COMPRESSION_BOUND} after the first 10 % of steps (at least {SETTLE_STEPS}). "
         "`max_density_error` is the max over steps of mean |rho/rho0 - 1| (it includes the free-surface "
         "deficit, large for tiny scenes). `energy_bound` is the largest bound value seen. Times in s, "
         "energies in J, speeds in m/s.",

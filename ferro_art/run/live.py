@@ -173,6 +173,7 @@ class LiveLoop:
         self.audio = None
         self._audio_cache: dict = {}
         self.pipe = None
+        self.health = None  # engine.health.HealthMonitor of the preset that plays (a show goes on: it only warns)
         self.sinks = []
         self.preview = None
         self.out_size = self._out_size(self.scene)
@@ -256,6 +257,12 @@ class LiveLoop:
         pipe = self.show.pipeline_for(scene, prefer=self.pipe)
         pipe.reset(scene)
         self.pipe, self.scene = pipe, scene
+        if self.health is None:
+            from ..engine.health import HealthMonitor
+
+            self.health = HealthMonitor(scene, n_particles=pipe.sim.n, on_warning=lambda w: log.warning("health: %s", w))
+        else:
+            self.health.reset(scene, n_particles=pipe.sim.n)
         if path is not None:  # a switch: from now on the new preset's file is the one hot-reloaded
             self.preset_path = Path(path)
             self.watcher = PresetWatcher(path)
@@ -325,6 +332,7 @@ class LiveLoop:
         if self.controls.consume_reset():
             t0 = time.perf_counter()
             self.pipe.reset()
+            self.health.reset()
             if self.audio is not None:
                 self.audio.start_clock()
             self._event("reset", self.preset_path.stem, (time.perf_counter() - t0) * 1e3)
@@ -415,6 +423,7 @@ class LiveLoop:
             budget = max(SIM_SHARE * period, (1.0 - FRAME_MARGIN) * period - other_s) - spent
             img, info = pipe.frame(self._overrides(now - t_start), 0.0 if paused else period, period,
                                    budget_s=budget, before_render=refresh)
+            self.health.check(pipe.sim)  # once a frame: speed, energy, magnetization against the preset's bounds
             window["steps"] += info.steps
             window["slow"] += 0 if info.complete else 1
             window["simulated"] += info.simulated
@@ -467,6 +476,10 @@ class LiveLoop:
             "slow_motion_frames": 0,
             "paused": False,
             "latency_ms": None,
+            "dt_ms": 0.0,
+            "dt_limit": "",
+            "clamped": 0,
+            "health": None,
             "ms": {},
             "osc": self._osc_stats(),
             "magnets": self._magnets(),
@@ -522,6 +535,8 @@ class LiveLoop:
             },
             "dt_ms": round(float(self.pipe.sim.stats.dt) * 1e3, 3),
             "dt_limit": self.pipe.sim.stats.dt_limit,
+            "clamped": int(self.pipe.sim.stats.clamped),
+            "health": self.health.stats(),
             "show": self.show.names(),
             "events": self._events(),
             "audio_in": None if self.audio_in is None else self.audio_in.stats(),

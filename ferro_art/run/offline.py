@@ -1,10 +1,40 @@
-"""Offline loops: simulate a preset to particle frames (no renderer is ever built here)."""
+"""Offline loops: simulate a preset to particle frames (no renderer is ever built here).
+
+Both loops watch the run with a health monitor (engine/health.py): a broken bound is printed once,
+on a line of its own above the progress bar, and kept in the monitor (the command prints its
+summary); ``strict=True`` stops the run there with a HealthError (exit 3), keeping every frame
+written before it (the MP4 is closed as on an interrupt, so it stays playable).
+"""
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from ..progress import Progress
+
+
+def _monitor(scene, health, bar):
+    """The run's HealthMonitor (``health``: one to use, None for a new one, False for none), printing
+    each new warning once through the progress bar (or on stderr)."""
+    if health is False:
+        return None
+    from ..engine.health import HealthMonitor
+
+    mon = health if health is not None else HealthMonitor(scene)
+    say = bar.message if bar is not None else (lambda text: print(text, file=sys.stderr, flush=True))
+    mon.on_warning = lambda w: say(str(w))
+    return mon
+
+
+def _stop_if_strict(new, strict):
+    if new and strict:
+        from ..engine.health import HealthError
+
+        raise HealthError(f"{new[0]} (--strict)")
+
+
+def _health_note(mon) -> str:
+    return f" health: {len(mon.warnings)} warning(s)" if mon is not None and mon.warnings else ""
 
 
 def write_ply(path: Path, positions: np.ndarray, velocities: np.ndarray | None = None) -> None:
@@ -35,14 +65,16 @@ def write_npz(path: Path, sim) -> None:
 
 
 def render_to_video(scene, out: str, frames: int, fps: float, width=None, height=None, arch="auto",
-                    export=None, progress=True, on_frame=None, still=None) -> int:
+                    export=None, progress=True, on_frame=None, still=None, health=None, strict=False) -> int:
     """Render ``frames`` frames (frame k at t = k / fps) to an MP4/TS/MKV file or a PNG folder.
 
     Deterministic: same preset + seed + arch -> the same frames. Frame k uses the audio envelope
     up to k / fps (frame-exact) and the track is muxed in, cut to the video's length. The MP4 is
     fragmented, so Ctrl-C, SIGTERM or even a kill leaves a playable file holding every frame
     written so far. ``export``: None, "ply" (particles) per frame next to the video.
-    Returns the frames written.
+    ``health``: the HealthMonitor to report to (None: a new one; False: none), checked once per
+    frame (speed and magnetization after every step too, through the Pipeline's ``step_hooks``); ``strict``: a warning stops
+    the render (HealthError) before the frame is written. Returns the frames written.
     """
     from ..controls import resolve_overrides
     from .pipeline import Pipeline
@@ -75,6 +107,9 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
         exp_dir = (outp.parent / (outp.stem + "_export")) if not png else folder / "export"
         exp_dir.mkdir(parents=True, exist_ok=True)
     bar = Progress(frames, label="render") if progress else None
+    mon = _monitor(scene, health, bar)
+    if mon is not None:  # per step: speed and magnetization (cheap); per frame below: energy too
+        pipe.step_hooks.append(lambda sim: _stop_if_strict(mon.observe_step(sim), strict))
     written = 0
     img = None
     try:
@@ -84,6 +119,8 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
                 i, ov = audio.override_at_frame(k)
                 overrides = resolve_overrides(scene.magnets, pipe.sim.time, {i: ov})
             img, _ = pipe.frame(overrides, (k / fps - pipe.sim.time) if k > 0 else 0.0, 1.0 / fps)
+            if mon is not None:
+                _stop_if_strict(mon.check(pipe.sim), strict)
             if png:
                 iio.imwrite(folder / f"frame_{k:05d}.png", img)
             else:
@@ -101,7 +138,7 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
             if bar:
                 mag = pipe.sim.magnetics
                 warn = f" magnetization NOT converged in {mag.unconverged} solves ({mag.last_info.get('reason', '')})" if mag and mag.unconverged else ""
-                bar.update(written, f"t={pipe.sim.time:.2f}s{warn}")
+                bar.update(written, f"t={pipe.sim.time:.2f}s{warn}{_health_note(mon)}")
     finally:
         if sink is not None:
             sink.close()
@@ -117,11 +154,14 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
     return written
 
 
-def simulate_to_frames(scene, out: Path, seconds: float, fps: float, arch: str = "auto", fmt: str = "npz", progress=True) -> int:
+def simulate_to_frames(scene, out: Path, seconds: float, fps: float, arch: str = "auto", fmt: str = "npz", progress=True,
+                       health=None, strict=False) -> int:
     """Simulate and write frame 0..N (N = seconds * fps) to ``out``; returns the frames written.
 
     Each frame is written atomically (temp file + rename), so an interrupted run leaves every
-    frame so far complete.
+    frame so far complete. ``health``: the HealthMonitor to report to (None: a new one; False:
+    none), fed after every step and checked at every frame; ``strict``: a warning stops the run
+    (HealthError) at that step.
     """
     from ..engine.simulation import Simulation
 
@@ -129,11 +169,18 @@ def simulate_to_frames(scene, out: Path, seconds: float, fps: float, arch: str =
     sim = Simulation(scene, arch=arch)
     n_frames = int(round(seconds * fps))
     bar = Progress(n_frames + 1, label="simulate") if progress else None
+    mon = _monitor(scene, health, bar)
     written = 0
     try:
         for k in range(n_frames + 1):
             if k > 0:
-                sim.advance(k / fps - sim.time)
+                end = sim.time + (k / fps - sim.time)  # sim.advance(k / fps - sim.time), watched after every step
+                while sim.time < end - 1e-12:
+                    sim.step(max_dt=end - sim.time)
+                    if mon is not None:
+                        _stop_if_strict(mon.observe_step(sim), strict)
+            if mon is not None:
+                _stop_if_strict(mon.check(sim), strict)
             path = out / f"frame_{k:05d}.{fmt}"
             if fmt == "npz":
                 write_npz(path, sim)
@@ -141,8 +188,10 @@ def simulate_to_frames(scene, out: Path, seconds: float, fps: float, arch: str =
                 write_ply(path, sim.positions(), sim.velocities())
             written += 1
             if bar:
-                bar.update(written, f"t={sim.time:.2f}s n={sim.n} dt={sim.stats.dt:.1e}")
+                bar.update(written, f"t={sim.time:.2f}s n={sim.n} dt={sim.stats.dt:.1e}{_health_note(mon)}")
     finally:
         if bar:
             bar.close()
+        if written < n_frames + 1:
+            print(f"simulate: {written} frames written to {out}", file=sys.stderr, flush=True)
     return written

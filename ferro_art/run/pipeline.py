@@ -36,6 +36,7 @@ class FrameInfo:
 class Pipeline:
     def __init__(self, scene, arch="auto", render=True, width=None, height=None, fps=None):
         self.sim = Simulation(scene, arch=arch)
+        self.step_hooks = []  # called with the Simulation after every step (offline: the health monitor)
         self._size = (width, height, fps)
         self.renderer = None
         self.scene = scene
@@ -121,6 +122,8 @@ class Pipeline:
         steps = 0
         while sim.time < target - 1e-12:
             sim.step(max_dt=target - sim.time)
+            for hook in self.step_hooks:  # offline: the health monitor after every step
+                hook(sim)
             steps += 1
             el = time.perf_counter() - t0
             # stop before a step that would not fit (the mean step so far predicts the next)

@@ -20,6 +20,9 @@ same seeded lattice, so particle i of two runs can be compared):
 - position: RMS over particles of |x_i - x_i,ref|, in particle spacings;
 - surface: RMS over xy columns (2 spacings wide) of the top particle's height minus the reference's, um.
 
+``--budget``: the error-budget study instead (ferro_art/report/budget.py: defaults picked from the
+rendered picture), written beside this report as budget.md / .csv / .png.
+
 Nothing heavy (taichi, matplotlib) is imported at module import time: the CLI lists reports by
 importing them.
 """
@@ -776,6 +779,9 @@ def write_markdown(path, cmd, preset, meta, dt_rows, tol_rows, ev_rows, m_rows, 
     L += _verdict(march_rows, "render.march_step", lambda v: f"{v:g}")
     L += notes.get("march", [])
     L += ["", "## Recommendations", ""] + notes.get("recommendations", ["(see each section's knee line)"]) + [""]
+    L += ["## Error budget", "", "The defaults picked from a picture budget (the cheapest value whose rendered 2 s clip "
+          "is within 2/255 RMS of the finest value's, interior density error <= 1 %): [budget.md](budget.md), made by "
+          "`ferro-art report accuracy --budget`.", ""]
     Path(path).write_text("\n".join(L) + "\n")
 
 
@@ -788,6 +794,9 @@ def add_arguments(parser):
     parser.add_argument("--quick", action="store_true", help="a tiny version (< 60 s) for the tests")
     parser.add_argument("--magnetization-csv", default=MAG_CSV,
                         help=f"the magnetization report's CSV to summarise (default {MAG_CSV}; missing: a small run)")
+    parser.add_argument("--budget", action="store_true",
+                        help="the error-budget study instead (ferro_art/report/budget.py): per knob the cheapest value "
+                             "whose rendered 2 s clip is within 2/255 RMS of the finest value's; writes budget.*")
 
 
 def _slope(xs, ys):
@@ -865,6 +874,11 @@ def _recommendations(dt_rows, tol_rows, ev_rows, grid_rows, grid0_rows, march_ro
 def run(args) -> int:
     import platform
     import sys
+
+    if getattr(args, "budget", False):
+        from .budget import run_budget
+
+        return run_budget(args)
 
     try:
         import matplotlib

@@ -22,7 +22,6 @@ and stamps each frame as it arrives, so fps and stalls are what a receiver sees.
 """
 import argparse
 import json
-import os
 import re
 import signal
 import statistics

@@ -151,7 +151,7 @@ def main():
         r = run_one(scaled_scene(scene, n), args, log)
         show(r, log)
         rows.append(r)
-    log(f"load average at end: " + ", ".join(f"{v:.2f}" for v in os.getloadavg()))
+    log("load average at end: " + ", ".join(f"{v:.2f}" for v in os.getloadavg()))
     if len(rows) > 1:
         log("\nscaling against the reference (the preset, N = %d):" % ref["n"])
         log("(time ratios r / ref; mag/SPH: this run's own ratio, wall and CPU)")

@@ -552,7 +552,7 @@ def main(argv=None):
                       f"{res['ms_per_particle_step']:.5f} ms/part-step", flush=True)
 
     # same start? (lattice of both codes)
-    (rp, x0p), (ro, x0o) = runs[(modes[0], "peer")][0], runs[(modes[0], "ours")][0]
+    (_, x0p), (_, x0o) = runs[(modes[0], "peer")][0], runs[(modes[0], "ours")][0]
     def rows_sorted(x):
         return x[np.lexsort(np.round(x / a.spacing * 4).T[::-1])]
 

@@ -8,7 +8,6 @@ difference form we use should not.
 """
 import numpy as np
 import pytest
-import taichi as ti
 
 from ferro_art.engine.density import compute_density
 from ferro_art.engine.kelvin_force import add_kelvin_force

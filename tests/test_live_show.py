@@ -9,7 +9,6 @@ stall of a build: a gap of several seconds, ~2-20 s here). The frame-rate bound 
 every 3 s window) is a measurement on a quiet machine: benchmarks/bench_live.py.
 """
 import json
-import os
 import re
 import signal
 import socket

@@ -10,7 +10,7 @@ import pytest
 import taichi as ti
 
 from ferro_art import spikes as sp
-from ferro_art.render.camera import Camera, auto_camera
+from ferro_art.render.camera import auto_camera
 from ferro_art.render.renderer import Renderer, estimate_spacing
 from ferro_art.render.surface import SurfaceGrid, fluid_fraction_numpy
 

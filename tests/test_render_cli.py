@@ -1,5 +1,4 @@
 """`ferro-art render` end to end: MP4 frame count and size, audio-reactive mux, interrupt safety."""
-import math
 import re
 import signal
 import subprocess

@@ -80,6 +80,39 @@ def test_reference_and_floor(study):
             assert not fl and all(r["mean_floor"] == 0.0 and r["mean_excess"] == r["mean_rms"] for r in kr)
 
 
+def test_picks_follow_the_rule(study):
+    _, rows = study
+    over_seen = 0
+    for knob in KNOBS:
+        kr = _knob(rows, knob)
+        picked = [r for r in kr if r["picked"]]
+        assert len(picked) == 1, knob
+        p = picked[0]
+        for r in kr:
+            ok = r["mean_excess"] <= budget.BUDGET_RMS and r["density_error"] <= budget.BUDGET_DENSITY
+            assert r["passes"] == ok, (knob, r["value"])
+            if not ok:
+                over_seen += 1
+                assert not r["picked"], (knob, r["value"])
+        assert p["passes"]
+        ok = [r for r in kr if r["passes"]]
+        ties = [r for r in ok if r["cost"] <= (1 + budget.TIE) * min(o["cost"] for o in ok)]
+        # of the equally cheap: the preset's value, else the coarsest (or the finer value whose clip it repeats)
+        chosen = [r for r in ties if r["is_preset"]] or [min(ties, key=lambda r: r["rank"])]
+        if chosen[0]["same_as"] and not chosen[0]["is_preset"]:
+            group = [r for r in ok if chosen[0]["same_as"] in (r["same_as"], budget._v(knob, r["value"]))]
+            chosen = [r for r in group if r["is_preset"]] or \
+                [r for r in group if budget._v(knob, r["value"]) == chosen[0]["same_as"]]
+        assert p is chosen[0], knob
+    assert over_seen > 0  # the rule was exercised
+    # a 24-cell grid is far off the 128-cell reference on real frames (measured ~32/255): never picked
+    grid = sorted(_knob(rows, "render.grid"), key=lambda r: r["rank"])
+    assert grid[0]["mean_rms"] > 3 * budget.BUDGET_RMS and not grid[0]["picked"] and not grid[0]["passes"]
+    march = sorted(_knob(rows, "render.march_step"), key=lambda r: r["rank"])
+    assert march[0]["mean_rms"] > march[1]["mean_rms"]  # 4 cells misses what 1 cell finds
+    assert not march[0]["picked"]
+
+
 def test_pick_function():
     def row(value, rms, cost, density=0.001, floor=0.0, ref=False):
         return dict(knob="solver.max_dt", value=value, rank=budget.rank("solver.max_dt", value), mean_rms=rms,

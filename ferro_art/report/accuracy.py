@@ -32,6 +32,8 @@ import os
 import time
 from pathlib import Path
 
+from . import tables
+
 DEFAULT_PRESET = "presets/default.toml"
 MAG_CSV = "docs/magnetization/magnetization.csv"
 
@@ -521,18 +523,11 @@ def knee(rows, good_enough=None):
 # --------------------------------------------------------------------------------------
 # outputs
 # --------------------------------------------------------------------------------------
-def _fmt(v):
-    if isinstance(v, float):
-        return "" if math.isnan(v) else f"{v:.6g}"
-    return "" if v is None else str(v)
+_fmt = tables.cell
 
 
 def write_csv(path, rows):
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=COLUMNS)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: _fmt(r.get(k)) for k in COLUMNS})
+    tables.write_csv(path, rows, COLUMNS)
 
 
 def _plot_curve(ax, rows, label_fmt, xlabel, ylabel, err_key="error", title=None):

@@ -42,6 +42,7 @@ import os
 import time
 from pathlib import Path
 
+from . import tables
 from .accuracy import density_error, interior_mask, last_keyframe, small_scene_dict
 
 BUDGET_RMS = 2.0  # of 255: the picture budget
@@ -445,27 +446,13 @@ def study(scene, cfg, arch, log):
 # --------------------------------------------------------------------------------------
 # outputs
 # --------------------------------------------------------------------------------------
-def _fmt(v):
-    if isinstance(v, float):
-        return "" if math.isnan(v) else f"{v:.6g}"
-    return "" if v is None else str(v)
-
-
-def write_csv(path, rows):
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=COLUMNS)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: _fmt(r.get(k)) for k in COLUMNS})
-
-
 def write_frames_csv(path, rows, fps, t_start):
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=FRAME_COLUMNS)
         w.writeheader()
         for r in rows:
             for i, (rms, fl, de) in enumerate(zip(r["_rms"], r["_floor"], r["_density"])):
-                w.writerow(dict(knob=r["knob"], value=_fmt(r["value"]), is_floor=r["is_floor"], frame=i + 1,
+                w.writerow(dict(knob=r["knob"], value=tables.cell(r["value"]), is_floor=r["is_floor"], frame=i + 1,
                                 t=f"{t_start + (i + 2) / fps:.4f}", rms=f"{rms:.4g}", floor=f"{fl:.4g}",
                                 density_error=f"{de:.4g}"))
 
@@ -747,7 +734,8 @@ def run_budget(args, cfg=None) -> int:
     log(f"error budget: {args.preset}, {'quick' if args.quick else 'full'}, arch {arch}")
     rows, meta = study(scene, cfg, arch, log)
     meta["last_keyframe"] = last_keyframe(scene)
-    write_csv(out / "budget.csv", rows)
+    # full precision: the picks can be recomputed from the file (tests do)
+    tables.write_csv(out / "budget.csv", rows, COLUMNS, digits=None)
     write_frames_csv(out / "budget_frames.csv", rows, meta["fps"], meta["t_start"])
     plot(out / "budget.png", rows, meta["fps"], plt)
     plot_frames(out / "budget_last_frame.png", meta, plt)

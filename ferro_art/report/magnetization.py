@@ -31,7 +31,7 @@ set_warm_start``) and of the magnetics stage (``reset``, ``update_field``, ``las
 
 Imports nothing heavy at import time (the CLI lists the report kinds by importing them).
 """
-import csv
+from . import tables
 import os
 import time
 
@@ -346,11 +346,7 @@ def every_study(scene, ks, steps, warm_steps, log, tols=()):
 # outputs
 # --------------------------------------------------------------------------------------
 def write_csv(path, rows):
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    tables.write_csv(path, rows, CSV_COLUMNS)
 
 
 def plot(path, conv_rows, every_rows, chis, plt):
@@ -503,7 +499,6 @@ def write_markdown(path, cmd, preset, note, conv_sum, conv_meta, every_sum, ever
     mv = sorted({(r["n"], r["matvec"]) for r in conv_sum})
     L += ["", "All-pairs product (one matvec) on this machine: " + ", ".join(f"N = {n}: {t * 1e3:.0f} ms" for n, t in mv) + ".", ""]
     L += ["### What the numbers show", ""]
-    nmax = max(r["n"] for r in conv_sum)
 
     def get(n, chi, m):
         for r in conv_sum:

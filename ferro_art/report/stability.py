@@ -91,8 +91,6 @@ def _decompression_energy(sim) -> float:
     at most MAX_DECOMPRESSION rho0 per step, so a compressed particle leaves at up to
     MAX_DECOMPRESSION dx / max_dt; this counts 1/2 m of that speed squared for each particle that
     starts above rest density (0 for a lattice at rest)."""
-    import numpy as np
-
     from ..engine.density import compute_density
     from ..engine.pressure_dfsph import MAX_DECOMPRESSION
 

@@ -8,7 +8,7 @@ Each section is a dict ``key -> Key`` (a leaf) or ``key -> Section`` / ``List`` 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 SUPPORTED_VERSIONS = (1,)

@@ -74,8 +74,11 @@ def main():
     import taichi as ti
     from ferro_art.render.renderer import Renderer
 
-    spikes = SimpleNamespace(enabled=True, beta=0.3, pattern="auto", square_above=3.0,
-                             wavelength_exponent=0.25, time_constant=0.15, hysteresis=0.1)
+    from ferro_art.spikes import spike_model
+
+    spikes = spike_model(dict(rest_density=1200.0, outer_density=1.2, surface_tension=0.025, susceptibility=1.0),
+                         dict(enabled=True, beta=0.3, pattern="auto", square_above=3.0,
+                              wavelength_exponent=0.25, time_constant=0.15, hysteresis=0.1))
     print(f"arch {arch}; ms per frame (min of {args.frames})")
     print(f"{'particles':>9} {'size':>9} {'field':>6} {'surface':>8} {'spikes':>7} {'march':>7} {'readback':>8} {'total':>7} {'aa px':>6}")
     for spacing, depth in pools:
@@ -84,7 +87,7 @@ def main():
         for w, h in args.res:
             cfg = SimpleNamespace(width=w, height=h, fps=30.0, grid=96, camera_position=None, camera_target=None,
                                   fov=40.0, light_direction=(-0.4, -0.6, 1.0), march_step=0.5, exposure=1.0)
-            r = Renderer(cfg, (0.05, 0.05, 0.05), len(P), spikes, None, particle_spacing=spacing)
+            r = Renderer(cfg, (0.05, 0.05, 0.05), len(P), spikes, particle_spacing=spacing)
             for field in (None, H):
                 r.reset_spikes()
                 r.profile = False

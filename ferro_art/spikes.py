@@ -27,6 +27,7 @@ docs/physics.md §9.3).
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -287,3 +288,63 @@ class SpikeState:
         target = np.where(self.on, spike_height(M, self.Mc, self.lambda_c, self.beta), 0.0)
         self.height = update_amplitude(self.height, target, dt, self.tau)
         return self.height
+
+
+# --------------------------------------------------------------------------- the spike model
+SHARPNESS = 1.5  # spike_profile exponent q: sharp tips, rounded bases (the renderer's t sqrt t)
+SQUARE_BAND = 0.15  # relative width of the hexagon -> square blend (square_weight)
+
+
+@dataclasses.dataclass(frozen=True)
+class SpikeModel:
+    """Everything the renderer needs to draw spikes, computed from the scene here (the renderer
+    computes no onset physics): onset magnetization and wavelength, the height law (eq. 15 as
+    ``beta lambda_c M / Mc`` capped), the spacing law, the planform and the state's dynamics."""
+
+    Mc: float  # critical magnetization (A/m), eq. 16
+    lambda_c: float  # onset wavelength (m)
+    chi: float  # susceptibility: M = chi H in the fluid
+    m_per_h: float  # M per unit of the H handed to the renderer (chi, or chi/(1+chi) for an applied field)
+    beta: float  # height at onset in onset wavelengths
+    cap: float  # largest height in onset wavelengths
+    wavelength_exponent: float
+    time_constant: float  # s
+    hysteresis: float
+    pattern: str  # auto | hexagonal | square
+    square_above: float
+    square_band: float = SQUARE_BAND
+    sharpness: float = SHARPNESS
+    lean: float = LEAN
+
+    @property
+    def h_ref(self) -> float:
+        """|H| (as handed to the renderer) that gives M = Mc."""
+        return self.Mc / max(self.m_per_h, 1e-12)
+
+    def height(self, M):
+        return spike_height(M, self.Mc, self.lambda_c, self.beta, self.cap)
+
+    def wavelength(self, M):
+        return spike_wavelength(M, self.Mc, self.lambda_c, self.wavelength_exponent)
+
+
+def spike_model(material, spikes_cfg, gravity: float = 9.81, applied_field: bool = False):
+    """The scene's :class:`SpikeModel` from its ``[material]`` and ``[spikes]`` sections (objects or
+    dicts), or None when spikes are off. ``applied_field``: the H the renderer gets is the applied
+    field, not the field in the fluid (flat layer: H_in = H0 / (1 + chi))."""
+    get = (lambda c, k: c[k]) if isinstance(spikes_cfg, dict) else getattr
+    if spikes_cfg is None or not bool(get(spikes_cfg, "enabled")):
+        return None
+    mget = (lambda c, k: c[k]) if isinstance(material, dict) else getattr
+    rho, rho_out = float(mget(material, "rest_density")), float(mget(material, "outer_density"))
+    sigma, chi = float(mget(material, "surface_tension")), float(mget(material, "susceptibility"))
+    return SpikeModel(
+        Mc=critical_magnetization(rho, rho_out, gravity, sigma, chi),
+        lambda_c=critical_wavelength(rho - rho_out, gravity, sigma),
+        chi=chi, m_per_h=chi / (1.0 + chi) if applied_field else chi,
+        beta=float(get(spikes_cfg, "beta")), cap=MAX_HEIGHT_WAVELENGTHS,
+        wavelength_exponent=float(get(spikes_cfg, "wavelength_exponent")),
+        time_constant=float(get(spikes_cfg, "time_constant")),
+        hysteresis=float(get(spikes_cfg, "hysteresis")),
+        pattern=str(get(spikes_cfg, "pattern")), square_above=float(get(spikes_cfg, "square_above")),
+    )

@@ -2,6 +2,7 @@
 
 One Renderer is shared by the tests (each Renderer instance compiles its own kernels).
 """
+import dataclasses
 import math
 from types import SimpleNamespace
 
@@ -45,10 +46,10 @@ def uniform_field(n, ratio, tilt_deg=0.0):
 @pytest.fixture(scope="module")
 def scene():
     P = pool()
-    spikes_cfg = SimpleNamespace(enabled=True, beta=0.3, pattern="auto", square_above=3.0,
-                                 wavelength_exponent=0.25, time_constant=0.0, hysteresis=0.1)
-    material = SimpleNamespace(rest_density=RHO, outer_density=RHO_AIR, surface_tension=SIGMA, susceptibility=CHI)
-    r = Renderer(render_cfg(), (L, L, L), len(P), spikes_cfg, material, particle_spacing=S)
+    spikes_cfg = dict(enabled=True, beta=0.3, pattern="auto", square_above=3.0,
+                      wavelength_exponent=0.25, time_constant=0.0, hysteresis=0.1)
+    material = dict(rest_density=RHO, outer_density=RHO_AIR, surface_tension=SIGMA, susceptibility=CHI)
+    r = Renderer(render_cfg(), (L, L, L), len(P), sp.spike_model(material, spikes_cfg, G), particle_spacing=S)
     return r, P
 
 
@@ -156,7 +157,8 @@ def test_hysteresis_on_grid_matches_numpy(scene):
 def test_growth_time_constant_on_grid(scene):
     r, P = scene
     r.reset_spikes()
-    r.spikes_cfg.time_constant = 0.15
+    model = r.spike_model
+    r.configure(r.cfg, dataclasses.replace(model, time_constant=0.15))  # a look change: nothing rebuilt
     try:
         H = uniform_field(len(P), 1.5)
         r.render_numpy(P, H, dt=0.15)
@@ -164,7 +166,7 @@ def test_growth_time_constant_on_grid(scene):
         got = r.spike_grid.state_height.to_numpy()[r.spike_grid.valid.to_numpy() >= 1]
         assert np.allclose(got, target * (1 - math.exp(-1.0)), rtol=1e-4)
     finally:
-        r.spikes_cfg.time_constant = 0.0
+        r.configure(r.cfg, model)
 
 
 def test_spikes_tilt_with_inclined_field(scene):

@@ -1,11 +1,7 @@
-"""Ray marcher and shading: black glossy ferrofluid in a glass box on a studio floor (Taichi).
+"""Ray march: the fluid's implicit surface in a glass box on a studio floor (Taichi).
 
 Surface: ``F(p) = phi(p - h(p) d(p)) - 1/2`` where ``phi`` is the fluid fraction grid
-(``surface.py``), ``d`` the outward spike direction and ``h`` the zero-mean procedural spike
-displacement (``ferro_art.spikes``: eq. 14 hexagons or the eq.-13 square pattern, sharpened to
-cones). The pattern coordinates (u, v) are those of p carried along ``d`` onto the plane normal
-to the mean spike direction, so they do not change along ``d`` and a point b of the flat
-surface goes exactly to ``b + h d``: spikes stand along the field (paper section 3.3).
+(``surface.py``) and ``h d`` the spike displacement along the field (``spike_field.py``).
 
 March: blocks of 4^3 cells are walked with a 3-D DDA and empty ones (``SurfaceGrid.occ``)
 skipped; inside occupied blocks the step is the larger of ``march_step`` cells (a fixed
@@ -14,49 +10,22 @@ fraction of the wavelength where spikes are) and the safe distance from the Lips
 it by at most 1 + slope); the first sign change is refined by bisection, the normal taken by
 tetrahedral differences.
 
-Shading (the paper renders specular reflection only; real ferrofluid is black): Schlick
-Fresnel reflection of a procedural studio (dim walls, a soft-box on the key light and a fill
-soft-box), a sharp highlight of the key light, a trace of brown diffuse, and occlusion in the
-spike valleys. Pixels on an edge (silhouette, a spike in front of the surface behind it, or a
-strong brightness step) get 2 more rotated-grid samples.
-"""
-import math
+Shading is the studio's (``studio.py``): the black dielectric reflects the room, the glass
+box adds a faint reflection and bright edges, the filmic curve tones the frame. Pixels on an
+edge (silhouette, a spike in front of the surface behind it, or a strong brightness step) get
+2 more rotated-grid samples.
 
+Every frame's parameters are one typed record (``params.FrameParams``).
+"""
 import numpy as np
 import taichi as ti
 
-from ..spikes import LEAN
+from . import studio
+from .params import FrameParams
+from .spike_field import SpikeField
 from .surface import BLOCK, ISO
 
-# parameter slots of RayMarcher.prm (one small field, written once per frame)
-P_CAM = 0  # position 0-2, forward 3-5, right 6-8, up 9-11, tan_half 12, aspect 13
-P_LIGHT = 14  # 14-16 unit vector towards the key light
-P_EXPOSURE = 17
-P_STEP = 18  # smallest march step (m)
-P_LIPSCHITZ = 19  # safe step per unit of -F (m)
-P_SPIKES = 20  # 1: spikes active
-P_K = 21
-P_ORIGIN = 22  # 22-24
-P_MEAN_HEX = 25
-P_MEAN_SQ = 26
-P_SHARP = 27
-P_SQ_ABOVE = 28
-P_SQ_BAND = 29
-P_PATTERN = 30  # 0 auto, 1 hexagonal, 2 square
-P_EDGE = 31  # glass edge half-width per unit distance (m/m)
-P_AA = 32  # 1: adaptive supersampling on (informational; RayMarcher.render(aa=...) decides)
-P_SLOPE = 34  # spike slope per unit height: 1.2 k max|grad S|
-P_E1 = 35  # 35-37 planform axes, normal to the mean spike direction
-P_E2 = 38  # 38-40
-P_NDIR = 41  # 41-43 mean spike direction
-P_STEP_SPIKE = 44  # smallest march step where spikes are (m)
-P_LIP0 = 33  # safe step per unit of -(phi - 1/2) without spikes (m)
-N_PRM = 48
-
-SQRT3 = math.sqrt(3.0)
 AA_SAMPLES = 2  # extra samples at high-contrast pixels (4: the full rotated grid; 2: half the cost)
-FRESNEL_F0 = 0.05  # oil-based carrier, n ~ 1.55
-GLASS_F0 = 0.04
 
 
 @ti.data_oriented
@@ -65,7 +34,8 @@ class RayMarcher:
         self.surf = surface
         self.sg = spike_grid
         self.width, self.height = int(width), int(height)
-        self.prm = ti.field(ti.f32, shape=N_PRM)
+        self.prm = FrameParams.field(shape=())
+        self.spikes = SpikeField(spike_grid, self.prm)
         self.img = ti.Vector.field(3, ti.f32, shape=(self.height, self.width))
         self.luma = ti.field(ti.f32, shape=(self.height, self.width))
         self.depth = ti.field(ti.f32, shape=(self.height, self.width))
@@ -89,143 +59,10 @@ class RayMarcher:
         return (c00 * (1 - f[1]) + c10 * f[1]) * (1 - f[2]) + (c01 * (1 - f[1]) + c11 * f[1]) * f[2]
 
     @ti.func
-    def coarse_coords(self, p):
-        g = p / self.sg.dxc_v
-        for a in ti.static(range(3)):
-            g[a] = ti.min(ti.max(g[a], 0.0), self.sg.n_v[a] - 1 - 1e-4)
-        i = ti.cast(ti.floor(g), ti.i32)
-        return i, g - i
-
-    @ti.func
-    def coarse_lerp(self, fld: ti.template(), i, f):
-        r = fld[i] * 0.0
-        for c in ti.static(ti.ndrange(2, 2, 2)):
-            w = 1.0
-            for a in ti.static(range(3)):
-                w *= f[a] if c[a] == 1 else 1.0 - f[a]
-            r += w * fld[i + ti.Vector(c)]
-        return r
-
-    @ti.func
-    def shaped(self, s):
-        # spikes.spike_profile with q = 1.5 (t sqrt t is cheaper than pow)
-        t = 1.0 - ti.sqrt(ti.max(1.0 - ti.min(ti.max(s, 0.0), 1.0), 0.0))
-        return t * ti.sqrt(t)
-
-    @ti.func
-    def spike_disp(self, p):
-        """(displacement along d, d, shaped profile S in [0, 1], height a) at p; 0 where no spikes."""
-        disp = 0.0
-        d = ti.Vector([0.0, 0.0, 1.0])
-        S = 0.5
-        a = 0.0
-        if self.prm[P_SPIKES] > 0.5:
-            i, f = self.coarse_coords(p)
-            hd = self.coarse_lerp(self.sg.height_dir, i, f)
-            a = hd[0]
-            if a > 1e-7:
-                d = ti.Vector([hd[1], hd[2], hd[3]]).normalized(1e-12)
-                rel = p - ti.Vector([self.prm[P_ORIGIN], self.prm[P_ORIGIN + 1], self.prm[P_ORIGIN + 2]])
-                # pattern coordinates: p is carried along the local direction d onto the plane
-                # through the origin normal to the mean spike direction n; (u, v) are its
-                # coordinates there. They do not change along d, so the flat surface point b goes
-                # exactly to b + h(u, v) d: spikes stand (and lean) along the local field, on one
-                # lattice over the whole region (spikes.pattern_coordinates is the numpy twin)
-                n = ti.Vector([self.prm[P_NDIR], self.prm[P_NDIR + 1], self.prm[P_NDIR + 2]])
-                # lean: only LEAN of the local deviation from n is followed; the full deviation of
-                # a small magnet's diverging field (50 deg at the rim) shears the outer cones into
-                # fins (spikes.LEAN)
-                d = (n + LEAN * (d - n)).normalized(1e-12)
-                dn = ti.max(d.dot(n), 0.3)  # fields within 73 deg of n; beyond, clamped
-                pp = rel - (rel.dot(n) / dn) * d
-                e1 = ti.Vector([self.prm[P_E1], self.prm[P_E1 + 1], self.prm[P_E1 + 2]])
-                e2 = ti.Vector([self.prm[P_E2], self.prm[P_E2 + 1], self.prm[P_E2 + 2]])
-                u = pp.dot(e1)
-                v = pp.dot(e2)
-                k = self.prm[P_K]
-                mode = self.prm[P_PATTERN]
-                w = 0.0
-                if mode > 1.5:
-                    w = 1.0
-                elif mode < 0.5:  # spikes.square_weight (smoothstep across square_above)
-                    ratio = self.coarse_lerp(self.sg.ratio, i, f)
-                    above = self.prm[P_SQ_ABOVE]
-                    band = self.prm[P_SQ_BAND]
-                    t = ti.min(ti.max((ratio - above * (1.0 - band)) / (2.0 * band * above), 0.0), 1.0)
-                    w = t * t * (3.0 - 2.0 * t)
-                s_hex = 0.0
-                s_sq = 0.0
-                if w < 1.0:
-                    # eq. 14 normalised to [0, 1] (spikes.normalised_hexagonal), with
-                    # cos(A + B) + cos(A - B) = 2 cos A cos B and cos 2B = 2 cos^2 B - 1
-                    cb = ti.cos(0.5 * k * v)
-                    fh = 2.0 * ti.cos(0.5 * SQRT3 * k * u) * cb + 2.0 * cb * cb - 1.0
-                    s_hex = self.shaped((fh + 1.5) / 4.5)
-                if w > 0.0:
-                    s_sq = self.shaped((ti.cos(k * u) + ti.cos(k * v) + 2.0) * 0.25)
-                S = (1.0 - w) * s_hex + w * s_sq
-                disp = a * ((1.0 - w) * (s_hex - self.prm[P_MEAN_HEX]) + w * (s_sq - self.prm[P_MEAN_SQ]))
-        return disp, d, S, a
-
-    @ti.func
     def field(self, p):
         """F(p) > 0 inside the fluid; the surface is F = 0."""
-        disp, d, S, a = self.spike_disp(p)
+        disp, d, S, a = self.spikes.displacement(p)
         return self.phi_at(p - disp * d) - ISO, a
-
-    # ------------------------------------------------------------------ environment
-    @ti.func
-    def softbox(self, dvec, c, half_w, half_h, power):
-        e1 = c.cross(ti.Vector([0.0, 0.0, 1.0])).normalized(1e-12)
-        e2 = e1.cross(c)
-        r = 0.0
-        cz = dvec.dot(c)
-        if cz > 0.0:
-            a = dvec.dot(e1) / cz
-            b = dvec.dot(e2) / cz
-            sx = 1.0 - ti.min(ti.max((ti.abs(a) - half_w) / (0.25 * half_w) + 1.0, 0.0), 1.0)
-            sy = 1.0 - ti.min(ti.max((ti.abs(b) - half_h) / (0.25 * half_h) + 1.0, 0.0), 1.0)
-            r = power * sx * sy
-        return r
-
-    @ti.func
-    def sky(self, dvec):
-        # studio: bright ceiling, grey walls, darker below the horizon
-        z = dvec[2]
-        c = ti.Vector([0.0, 0.0, 0.0])
-        if z >= 0.0:
-            # dim studio walls, a little brighter towards the ceiling: the black fluid stays
-            # black and the soft-boxes give the gloss
-            c = ti.Vector([0.30, 0.31, 0.33]) + (ti.Vector([0.50, 0.51, 0.53]) - ti.Vector([0.30, 0.31, 0.33])) * ti.sqrt(z)
-        else:
-            c = ti.Vector([0.30, 0.29, 0.28]) * (1.0 + z * 0.5)
-        return c
-
-    @ti.func
-    def env(self, dvec):
-        L = ti.Vector([self.prm[P_LIGHT], self.prm[P_LIGHT + 1], self.prm[P_LIGHT + 2]])
-        fill = ti.Vector([-L[0], -L[1], 0.35]).normalized(1e-12)
-        c = self.sky(dvec)
-        c += ti.Vector([1.0, 0.98, 0.95]) * self.softbox(dvec, L, 0.45, 0.3, 8.0)
-        c += ti.Vector([0.85, 0.9, 1.0]) * self.softbox(dvec, fill, 0.7, 0.18, 4.0)
-        return c
-
-    @ti.func
-    def backdrop(self, dvec):
-        # what a ray that misses everything sees: a seamless light-grey studio wall
-        z = ti.max(dvec[2], 0.0)
-        return ti.Vector([0.80, 0.81, 0.83]) - 0.25 * z
-
-    @ti.func
-    def floor_color(self, p):
-        # light floor with soft contact shadow around the container's foot
-        lx, ly = self.size_v[0], self.size_v[1]
-        dx = ti.max(ti.max(-p[0], p[0] - lx), 0.0)
-        dy = ti.max(ti.max(-p[1], p[1] - ly), 0.0)
-        dist = ti.sqrt(dx * dx + dy * dy)
-        occl = 1.0 - 0.45 * ti.exp(-dist / (0.06 * ti.max(lx, ly)))
-        r = ti.sqrt(p[0] * p[0] + p[1] * p[1]) / (6.0 * ti.max(lx, ly))
-        return ti.Vector([0.74, 0.73, 0.71]) * occl * (1.0 - 0.3 * ti.min(r, 1.0))
 
     # ------------------------------------------------------------------ tracing
     @ti.func
@@ -250,8 +87,8 @@ class RayMarcher:
         field() is inlined once (compile time grows with every inlined copy).
         """
         hit = -1.0
-        step_min = self.prm[P_STEP]
-        lip = self.prm[P_LIPSCHITZ]
+        step_min = self.prm[None].step
+        lip = self.prm[None].lipschitz
         bsz = self.surf.dx_v * BLOCK
         nb = ti.Vector([self.surf.block_shape[0], self.surf.block_shape[1], self.surf.block_shape[2]])
         p0 = o + t0 * d
@@ -313,7 +150,7 @@ class RayMarcher:
                         t = t1
                     continue
                 amax = self.surf.block_amp[b]  # no spike reaching this block is taller
-                slope = 1.0 + amax * self.prm[P_SLOPE]
+                slope = 1.0 + amax * self.prm[None].slope
             else:
                 tq = 0.5 * (ta + tb)
             f = 0.0
@@ -333,9 +170,9 @@ class RayMarcher:
                     first = 0
                     t_prev = t
                     # slope bound of F: spikes reaching this block are <= amax tall and their
-                    # flanks rise at most amax k max|grad S| (P_SLOPE = 1.2 k max|grad S|)
+                    # flanks rise at most amax k max|grad S| (FrameParams.slope = 1.2 k max|grad S|)
                     # (where spikes are, the smallest step is a fixed fraction of the wavelength)
-                    smin = step_min if slope == 1.0 else self.prm[P_STEP_SPIKE]
+                    smin = step_min if slope == 1.0 else self.prm[None].step_spike
                     t += ti.max(smin, -f * lip / slope)
             else:
                 if f >= 0.0:
@@ -365,10 +202,10 @@ class RayMarcher:
     def glass(self, c, p, d, nrm, dist):
         # faint Fresnel reflection on a side wall plus a bright line along the box edges
         cosv = ti.abs(d.dot(nrm))
-        fr = GLASS_F0 + (1.0 - GLASS_F0) * ti.pow(1.0 - cosv, 5.0)
+        fr = studio.fresnel_ti(cosv, studio.GLASS_F0)
         refl = d - 2.0 * d.dot(nrm) * nrm
-        c = c * (1.0 - fr) + fr * self.env(refl)
-        w = self.prm[P_EDGE] * dist
+        c = c * (1.0 - fr) + fr * studio.environment(refl, self.prm[None].key)
+        w = self.prm[None].edge * dist
         near = 0
         for a in ti.static(range(3)):
             if ti.min(ti.abs(p[a]), ti.abs(p[a] - self.size_v[a])) < w:
@@ -396,12 +233,12 @@ class RayMarcher:
     @ti.func
     def trace(self, o, d):
         """(colour, distance to the fluid or -1)."""
-        L = ti.Vector([self.prm[P_LIGHT], self.prm[P_LIGHT + 1], self.prm[P_LIGHT + 2]])
+        key = self.prm[None].key
         zero = ti.Vector([0.0, 0.0, 0.0])
-        c = self.backdrop(d)
+        c = studio.backdrop(d)
         if d[2] < 0.0:
             tf = -o[2] / d[2]
-            c = self.floor_color(o + tf * d)
+            c = studio.stage_floor(o + tf * d, self.size_v)
         t0, t1 = self.box_hit(o, d, zero, self.size_v)
         hit = -1.0
         if t1 > ti.max(t0, 0.0):
@@ -413,17 +250,11 @@ class RayMarcher:
                 nf, dwall = self.face_normal(p)
                 if hit <= t0 + 1e-9 or dwall < 1e-6:
                     n = nf  # flat fluid face against the glass
-                disp, dd, S, amp = self.spike_disp(p)
-                cosv = ti.max(-d.dot(n), 0.0)
-                fr = FRESNEL_F0 + (1.0 - FRESNEL_F0) * ti.pow(1.0 - cosv, 5.0)
-                refl = d - 2.0 * d.dot(n) * n
-                # valleys between spikes see the neighbouring (black) spikes, not the sky
+                disp, dd, S, amp = self.spikes.displacement(p)
+                # valleys between spikes see the neighbouring (black) spikes, not the room
                 # (faded in with the height so the edge of the spiked region leaves no seam)
-                occl = 1.0 - 0.45 * (1.0 - ti.sqrt(S)) * ti.min(amp * self.prm[P_K] * 0.125, 1.0)
-                hv = (L - d).normalized(1e-12)
-                spec = ti.pow(ti.max(n.dot(hv), 0.0), 400.0) * 12.0
-                diff = ti.max(n.dot(L), 0.0) * ti.Vector([0.012, 0.009, 0.007])
-                c = fr * (self.env(refl) * occl + spec) + diff
+                valley = 0.45 * (1.0 - ti.sqrt(S)) * ti.min(amp * self.prm[None].k * 0.125, 1.0)
+                c = studio.black_dielectric(d, n, key, valley)
             else:
                 # no fluid: floor inside the box (already in c unless looking through the back wall)
                 pe = o + t1 * d
@@ -439,15 +270,10 @@ class RayMarcher:
 
     @ti.func
     def camera_ray(self, px, py):
-        o = ti.Vector([self.prm[0], self.prm[1], self.prm[2]])
-        fw = ti.Vector([self.prm[3], self.prm[4], self.prm[5]])
-        rt = ti.Vector([self.prm[6], self.prm[7], self.prm[8]])
-        up = ti.Vector([self.prm[9], self.prm[10], self.prm[11]])
-        th = self.prm[12]
-        aspect = self.prm[13]
-        sx = (2.0 * px / self.width - 1.0) * th * aspect
-        sy = (1.0 - 2.0 * py / self.height) * th
-        return o, (fw + sx * rt + sy * up).normalized()
+        cam = self.prm[None]
+        sx = (2.0 * px / self.width - 1.0) * cam.tan_half * cam.aspect
+        sy = (1.0 - 2.0 * py / self.height) * cam.tan_half
+        return cam.cam_pos, (cam.cam_fw + sx * cam.cam_rt + sy * cam.cam_up).normalized()
 
     # ------------------------------------------------------------------ kernels
     @ti.kernel
@@ -473,8 +299,9 @@ class RayMarcher:
                     self.depth[y, x] = tq
             if refine == 0:
                 self.img[y, x] = c
-                cc = ti.min(c * self.prm[P_EXPOSURE], 1.0)
-                self.luma[y, x] = ti.sqrt(0.3 * cc[0] + 0.59 * cc[1] + 0.11 * cc[2])  # ~display space
+                # display-space luma of the toned sample (what the edge flags compare)
+                lum = (0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2]) * self.prm[None].exposure
+                self.luma[y, x] = studio.srgb_ti(studio.filmic_ti(lum))
             elif nq > 0:
                 self.img[y, x] = (self.img[y, x] + c) / (1.0 + nq)
 
@@ -506,14 +333,11 @@ class RayMarcher:
 
     @ti.kernel
     def _tonemap(self):
-        # exposure, soft shoulder above 0.8 (soft-box reflections), sRGB-ish gamma
+        # exposure, the filmic curve per channel, sRGB (studio.filmic, studio.srgb_encode)
         for y, x in self.img:
-            c = self.img[y, x] * self.prm[P_EXPOSURE]
+            c = self.img[y, x] * self.prm[None].exposure
             for a in ti.static(range(3)):
-                v = c[a]
-                if v > 0.8:
-                    v = 0.8 + 0.2 * (1.0 - ti.exp(-(v - 0.8) / 0.2))
-                v = ti.pow(ti.max(v, 0.0), 1.0 / 2.2)
+                v = studio.srgb_ti(studio.filmic_ti(c[a]))
                 self.out[y, x, a] = ti.cast(ti.min(v * 255.0 + 0.5, 255.0), ti.u8)
 
     @ti.kernel
@@ -530,8 +354,13 @@ class RayMarcher:
         return out
 
     # ------------------------------------------------------------------ python API
-    def set_params(self, prm: np.ndarray):
-        self.prm.from_numpy(prm.astype(np.float32))
+    @ti.kernel
+    def _set_params(self, prm: FrameParams):
+        self.prm[None] = prm
+
+    def set_params(self, prm):
+        """This frame's :data:`FrameParams` (one kernel call)."""
+        self._set_params(prm)
 
     def render(self, aa: bool = True, aa_threshold: float = 0.25, depth_jump: float = 0.02):
         self._shade(0)

@@ -1,36 +1,34 @@
 """Off-screen renderer: particles (+ field) -> RGB frame. Pure Taichi kernels, no window.
 
-    r = Renderer(scene.render, scene.container.size, n_max, scene.spikes, scene.material)
+    model = spikes.spike_model(scene.material, scene.spikes, gravity)   # None: no spikes
+    r = Renderer(scene.render, scene.container.size, n_max, model)
     rgb = r.render(x_field, n, h_field=H, dt=1 / scene.render.fps)   # (H, W, 3) uint8
 
 Stages per frame: fluid-fraction grid from the positions (``surface.py``), spike state from
-the field at the particles (``spike_grid.py``), ray march + shading (``raymarch.py``).
-Without a field (``h_field=None``) or with spikes disabled there are no spikes.
+the field at the particles (``spike_grid.py``), ray march (``raymarch.py``: the spike field of
+``spike_field.py``, the studio of ``studio.py``). The spike model comes from the scene
+(``ferro_art.spikes``): the renderer computes no onset physics. Without a field
+(``h_field=None``) or without a spike model there are no spikes.
 """
 import math
 import time
-from types import SimpleNamespace
 
 import numpy as np
 import taichi as ti
 
 from .. import spikes as sp
 from .camera import auto_camera
-from .raymarch import (
-    N_PRM, P_AA, P_CAM, P_EDGE, P_EXPOSURE, P_K, P_LIGHT, P_LIPSCHITZ, P_MEAN_HEX, P_MEAN_SQ,
-    P_E1, P_E2, P_LIP0, P_NDIR, P_STEP_SPIKE, P_ORIGIN, P_PATTERN, P_SLOPE, P_SHARP, P_SPIKES, P_SQ_ABOVE, P_SQ_BAND, P_STEP, RayMarcher,
-)
+from .params import FrameParams
+from .raymarch import RayMarcher
 from .spike_grid import SpikeGrid
 from .surface import SurfaceGrid
 
-# defaults of the [spikes] and [material] sections (ferro_art/scene/schema.py), used when the
-# caller passes None
-_SPIKE_DEFAULTS = dict(enabled=True, beta=1.0, pattern="auto", square_above=3.0,
-                       wavelength_exponent=0.25, time_constant=0.15, hysteresis=0.1)
-_MATERIAL_DEFAULTS = dict(rest_density=1200.0, outer_density=1.2, surface_tension=0.025, susceptibility=1.0)
-
-SHARPNESS = 1.5  # spikes.spike_profile exponent (raymarch.shaped hard-codes t sqrt t)
-SQUARE_BAND = 0.15  # relative width of the hexagon -> square blend
+# stands in for the spike model while a scene has none (the spike grid keeps its fields)
+_NO_SPIKES = sp.spike_model(
+    dict(rest_density=1200.0, outer_density=1.2, surface_tension=0.025, susceptibility=1.0),
+    dict(enabled=True, beta=0.3, pattern="auto", square_above=3.0, wavelength_exponent=0.25,
+         time_constant=0.15, hysteresis=0.1))
+_PATTERNS = {"auto": 0, "hexagonal": 1, "square": 2}
 
 
 def _get(cfg, key, default):
@@ -58,15 +56,13 @@ class Renderer:
 
     render_cfg: the [render] section (width, height, fps, grid, camera_position, camera_target,
     fov, light_direction, march_step, exposure); container_size: (Lx, Ly, Lz) m; n_max: most
-    particles; spikes_cfg: the [spikes] section (None: no spikes); material: the [material]
-    section (densities, surface tension, susceptibility; None: schema defaults).
+    particles; spike_model: the scene's :class:`ferro_art.spikes.SpikeModel` (None: no spikes).
     particle_spacing: the fluid's spacing (None: estimated from the first frame's positions);
-    smoothing: surface Gaussian sigma in spacings; applied_field: the h given is the applied
-    (external) field, not the field inside the fluid; aa: adaptive supersampling; gravity: |g|.
+    smoothing: surface Gaussian sigma in spacings; aa: adaptive supersampling.
     """
 
-    def __init__(self, render_cfg, container_size, n_max, spikes_cfg=None, material=None, *,
-                 particle_spacing=None, smoothing=0.8, applied_field=False, aa=True, gravity=9.81):
+    def __init__(self, render_cfg, container_size, n_max, spike_model=None, *,
+                 particle_spacing=None, smoothing=0.8, aa=True):
         self.size = np.asarray(container_size, float)
         self.n_max = int(n_max)
         self.width, self.height = int(render_cfg.width), int(render_cfg.height)
@@ -81,7 +77,7 @@ class Renderer:
         self.last_aa_pixels = 0
         self._x = None
         self._h = None
-        self.configure(render_cfg, spikes_cfg, material, applied_field=applied_field, aa=aa, gravity=gravity)
+        self.configure(render_cfg, spike_model, aa=aa)
         if self.spacing is not None:
             self._build(self.spacing)
 
@@ -90,8 +86,8 @@ class Renderer:
         return (self.width, self.height, int(self.cfg.grid), tuple(float(c) for c in self.size),
                 self.spacing, self.smoothing, self.n_max)
 
-    def configure(self, render_cfg, spikes_cfg=None, material=None, *, applied_field=False, aa=True, gravity=9.81):
-        """Set the scene's look (camera, light, material, spikes) without allocating anything.
+    def configure(self, render_cfg, spike_model=None, *, aa=True):
+        """Set the scene's look (camera, light, spikes) without allocating anything.
 
         The frame size and ``render_cfg.grid`` must stay as built (see :meth:`shape`).
         """
@@ -99,30 +95,22 @@ class Renderer:
             raise ValueError("configure can not change the frame size; build a new Renderer")
         if self.surface is not None and int(render_cfg.grid) != int(self.cfg.grid):
             raise ValueError("configure can not change render.grid; build a new Renderer")
+        if spike_model is not None and spike_model.sharpness != sp.SHARPNESS:
+            raise ValueError(f"the ray marcher draws spike profiles of sharpness {sp.SHARPNESS} only")
         self.cfg = render_cfg
-        self.spikes_enabled = spikes_cfg is not None and bool(_get(spikes_cfg, "enabled", True))
-        self.spikes_cfg = SimpleNamespace(**{k: _get(spikes_cfg, k, v) for k, v in _SPIKE_DEFAULTS.items()})
-        mat = {k: float(_get(material, k, v)) for k, v in _MATERIAL_DEFAULTS.items()}
-        self.material = SimpleNamespace(**mat)
-        self.g = float(gravity)
-        d_rho = mat["rest_density"] - mat["outer_density"]
-        self.Mc = sp.critical_magnetization(mat["rest_density"], mat["outer_density"], self.g,
-                                            mat["surface_tension"], mat["susceptibility"])
-        self.lambda_c = sp.critical_wavelength(d_rho, self.g, mat["surface_tension"])
-        self.applied_field = bool(applied_field)
+        self.spike_model = spike_model
+        self.spikes_enabled = spike_model is not None
         self.aa = bool(aa)
         self.camera = None  # set up again on the next frame (the target may come from the positions)
         if self.spike_grid is not None:
-            self.spike_grid.configure(self.Mc, self.lambda_c, self.material.susceptibility, self.spikes_cfg,
-                                      applied_field=self.applied_field)
+            self.spike_grid.configure(spike_model or _NO_SPIKES)
             self.spike_grid.reset()
 
     # ------------------------------------------------------------------ setup
     def _build(self, spacing):
         self.spacing = spacing
         self.surface = SurfaceGrid(self.size, int(self.cfg.grid), spacing, self.smoothing)
-        self.spike_grid = SpikeGrid(self.surface, self.Mc, self.lambda_c, self.material.susceptibility,
-                                    self.spikes_cfg, applied_field=self.applied_field)
+        self.spike_grid = SpikeGrid(self.surface, self.spike_model or _NO_SPIKES)
         self.marcher = RayMarcher(self.surface, self.spike_grid, self.width, self.height)
 
     def _setup_camera(self, target_guess):
@@ -132,50 +120,36 @@ class Renderer:
                                   position=self.cfg.camera_position)
 
     def _params(self):
-        p = np.zeros(N_PRM, np.float64)
         cam = self.camera
         f, r, u = cam.basis()
-        p[P_CAM:P_CAM + 3] = cam.position
-        p[P_CAM + 3:P_CAM + 6] = f
-        p[P_CAM + 6:P_CAM + 9] = r
-        p[P_CAM + 9:P_CAM + 12] = u
-        p[P_CAM + 12] = cam.tan_half()
-        p[P_CAM + 13] = self.width / self.height
         L = np.asarray(self.cfg.light_direction, float)
-        p[P_LIGHT:P_LIGHT + 3] = L / max(np.linalg.norm(L), 1e-12)
-        p[P_EXPOSURE] = float(self.cfg.exposure)
-        dxmin = float(self.surface.dx.min())
-        p[P_STEP] = float(self.cfg.march_step) * dxmin
         sg = self.spike_grid
+        m = self.spike_model or _NO_SPIKES
         spiking = self.spikes_enabled and sg.max_height > 0.0 and sg.origin is not None
-        # safe step per unit of -F: |grad phi| <= 1/(sigma sqrt(2 pi)) (a Gaussian-blurred step;
-        # 0.8 margin for compressed regions with phi > 1); spikes steepen F by at most 1 + slope,
-        # slope = height * k * max|grad S| (max|grad S| = 0.87 k for q = 1.5, measured in tests)
-        # (the local height at each step is used, with 20 % margin for its variation)
-        lip0 = 0.8 * self.surface.sigma * math.sqrt(2.0 * math.pi)
-        p[P_LIPSCHITZ] = lip0
-        p[P_LIP0] = lip0
-        p[P_SLOPE] = 1.2 * sg.k * sp.profile_max_slope(SHARPNESS)
-        p[P_SPIKES] = 1.0 if spiking else 0.0
-        p[P_K] = sg.k
-        if sg.origin is not None:
-            p[P_ORIGIN:P_ORIGIN + 3] = sg.origin
+        step = float(self.cfg.march_step) * float(self.surface.dx.min())
         e1, e2 = sp.planform_axes(sg.mean_dir)
-        p[P_E1:P_E1 + 3] = e1
-        p[P_E2:P_E2 + 3] = e2
-        p[P_NDIR:P_NDIR + 3] = sg.mean_dir
-        # where spikes are the geometry's scale is the wavelength: 0.12 of it as the least step
-        # (0.08 -> 0.12 changed 211 of 230k pixels of a close-up, at 25 % less march time)
-        p[P_STEP_SPIKE] = max(p[P_STEP], 0.12 * 2.0 * math.pi / sg.k)
-        p[P_MEAN_HEX] = sp.profile_mean("hexagonal", SHARPNESS)
-        p[P_MEAN_SQ] = sp.profile_mean("square", SHARPNESS)
-        p[P_SHARP] = SHARPNESS
-        p[P_SQ_ABOVE] = float(self.spikes_cfg.square_above)
-        p[P_SQ_BAND] = SQUARE_BAND
-        p[P_PATTERN] = {"auto": 0, "hexagonal": 1, "square": 2}[self.spikes_cfg.pattern]
-        p[P_EDGE] = 0.7 * 2.0 * cam.tan_half() / self.height  # ~0.7 px half-width
-        p[P_AA] = 1.0 if self.aa else 0.0
-        return p
+        v3 = lambda a: ti.math.vec3(*(float(c) for c in a))  # noqa: E731
+        return FrameParams(
+            cam_pos=v3(cam.position), cam_fw=v3(f), cam_rt=v3(r), cam_up=v3(u),
+            tan_half=float(cam.tan_half()), aspect=self.width / self.height,
+            key=v3(L / max(np.linalg.norm(L), 1e-12)), exposure=float(self.cfg.exposure),
+            step=step,
+            # safe step per unit of -F: |grad phi| <= 1/(sigma sqrt(2 pi)) (a Gaussian-blurred step;
+            # 0.8 margin for compressed regions with phi > 1); spikes steepen F by at most
+            # 1 + slope, slope = height * k * max|grad S| (the local height at each step is used,
+            # with 20 % margin for its variation)
+            lipschitz=0.8 * self.surface.sigma * math.sqrt(2.0 * math.pi),
+            # where spikes are the geometry's scale is the wavelength: 0.12 of it as the least step
+            # (0.08 -> 0.12 changed 211 of 230k pixels of a close-up, at 25 % less march time)
+            step_spike=max(step, 0.12 * 2.0 * math.pi / sg.k),
+            slope=1.2 * sg.k * sp.profile_max_slope(m.sharpness),
+            edge=0.7 * 2.0 * cam.tan_half() / self.height,  # ~0.7 px half-width
+            spikes=1 if spiking else 0, k=float(sg.k),
+            origin=v3(sg.origin if sg.origin is not None else (0.0, 0.0, 0.0)),
+            ndir=v3(sg.mean_dir), e1=v3(e1), e2=v3(e2), lean=float(m.lean),
+            mean_hex=sp.profile_mean("hexagonal", m.sharpness), mean_sq=sp.profile_mean("square", m.sharpness),
+            pattern=_PATTERNS[m.pattern], square_above=float(m.square_above), square_band=float(m.square_band),
+        )
 
     def _tick(self, name, t0):
         if self.profile:
@@ -209,7 +183,8 @@ class Renderer:
             if not self.spikes_enabled:
                 reach = 0.0
         # spikes rise (1 - <S>) of their height along the mean direction and sink <S>; 5 % margin
-        means = (sp.profile_mean("hexagonal", SHARPNESS), sp.profile_mean("square", SHARPNESS))
+        sharp = (self.spike_model or _NO_SPIKES).sharpness
+        means = (sp.profile_mean("hexagonal", sharp), sp.profile_mean("square", sharp))
         self.surface.dilate_blocks(reach, sg.height, direction=sg.mean_dir,
                                    up_fraction=min(1.0, 1.05 * (1.0 - min(means))),
                                    down_fraction=min(1.0, 1.05 * max(means)))

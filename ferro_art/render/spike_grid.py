@@ -17,7 +17,6 @@ import math
 import numpy as np
 import taichi as ti
 
-from .. import spikes as sp
 from .surface import BLOCK
 
 _FIXED = float(1 << 24)  # fixed-point scale for deposits (i64)
@@ -37,17 +36,16 @@ def _face_offset(q):
 class SpikeGrid:
     """Coarse grid of field, magnetization and spike height over the container.
 
-    surface: the :class:`SurfaceGrid` (sets the node layout); Mc, lambda_c: onset values;
-    chi: susceptibility; spikes_cfg: the [spikes] section; applied_field: H given at the
-    particles is the applied (external) field rather than the field inside the fluid, so the
-    flat-layer demagnetization M = chi H / (1 + chi) is used.
+    surface: the :class:`SurfaceGrid` (sets the node layout); model: the scene's
+    :class:`ferro_art.spikes.SpikeModel` (onset values, height and spacing laws, dynamics; it
+    says whether the H handed over is the field in the fluid or the applied field).
     """
 
-    def __init__(self, surface, Mc, lambda_c, chi, spikes_cfg, applied_field=False):
+    def __init__(self, surface, model):
         self.surf = surface
         self.shape = tuple(b + 1 for b in surface.block_shape)
         self.dxc = surface.dx * BLOCK
-        self.configure(Mc, lambda_c, chi, spikes_cfg, applied_field)
+        self.configure(model)
         self.wsum = ti.field(ti.i64, shape=self.shape)
         self.hsum = ti.Vector.field(3, ti.i64, shape=self.shape)
         self.ratio = ti.field(ti.f32, shape=self.shape)  # M / Mc
@@ -70,13 +68,12 @@ class SpikeGrid:
         self.max_height = 0.0
         self.mean_dir = np.array([0.0, 0.0, 1.0])
 
-    def configure(self, Mc, lambda_c, chi, spikes_cfg, applied_field=False):
-        """Onset values and [spikes] settings: plain values handed to the kernels as arguments,
-        so a new scene's material and spikes need no new fields or compiled kernels."""
-        self.Mc, self.lambda_c, self.chi = float(Mc), float(lambda_c), float(chi)
-        self.cfg = spikes_cfg
-        self.m_per_h = chi / (1.0 + chi) if applied_field else chi
-        self.h_ref = self.Mc / max(self.m_per_h, 1e-12)  # |H| giving M = Mc
+    def configure(self, model):
+        """The spike model: plain values handed to the kernels as arguments, so a new scene's
+        material and spikes need no new fields or compiled kernels."""
+        self.model = model
+        self.Mc, self.lambda_c = model.Mc, model.lambda_c
+        self.h_ref = model.h_ref  # |H| giving M = Mc
 
     @ti.kernel
     def _clear(self):
@@ -265,11 +262,12 @@ class SpikeGrid:
             self._fill(*a, *b)
             self._fill(*b, *a)
         self._smooth_dir()
-        tau = float(self.cfg.time_constant)
+        m = self.model
+        tau = m.time_constant
         dt_over_tau = 1e9 if tau <= 0.0 else float(dt) / tau
-        hpr = float(self.cfg.beta) * self.lambda_c  # height per (M / Mc): spikes.spike_height
-        cap = sp.MAX_HEIGHT_WAVELENGTHS * self.lambda_c
-        self._update_state(dt_over_tau, 1.0 - float(self.cfg.hysteresis), hpr, cap)
+        hpr = m.beta * self.lambda_c  # height per (M / Mc): SpikeModel.height
+        cap = m.cap * self.lambda_c
+        self._update_state(dt_over_tau, 1.0 - m.hysteresis, hpr, cap)
         self._smooth_height()
         st = self.stats.to_numpy().astype(np.float64) / 4096.0
         # the largest smoothed height at surface/air nodes; interior nodes (stronger field nearer
@@ -280,7 +278,7 @@ class SpikeGrid:
             centroid = st[2:5] / st[0] * self.dxc
             md = st[6:9]
             md = md / np.linalg.norm(md) if np.linalg.norm(md) > 1e-9 * st[0] else np.array([0.0, 0.0, 1.0])
-            lam = sp.spike_wavelength(mean_ratio, 1.0, self.lambda_c, float(self.cfg.wavelength_exponent))
+            lam = float(m.wavelength(mean_ratio * m.Mc))
             k_new = 2.0 * math.pi / lam
             # pattern parameters follow the field with the spikes' own time constant so a
             # noisy field does not make the lattice jitter

@@ -283,14 +283,14 @@ def render_state(scene, arch, log):
 def make_renderer(scene, n, size, **changes):
     from ..render.renderer import Renderer
     from ..run.pipeline import render_settings
+    from ..spikes import spike_model
     from ..scene import with_changes
 
     cfg = render_settings(scene, *(size or (None, None)))
     cfg = with_changes(cfg, **changes)
-    spikes = scene.spikes if (scene.magnets and scene.spikes.enabled) else None
     g = float(sum(v * v for v in scene.solver.gravity)) ** 0.5 or 9.81
-    return Renderer(cfg, scene.container.size, n, spikes_cfg=spikes, material=scene.material,
-                    particle_spacing=scene.particles.spacing, gravity=g)
+    model = spike_model(scene.material, scene.spikes, g) if scene.magnets else None
+    return Renderer(cfg, scene.container.size, n, model, particle_spacing=scene.particles.spacing)
 
 
 SPIKE_DT = 10.0  # s: >> spikes.time_constant, one frame brings the spikes to their steady height

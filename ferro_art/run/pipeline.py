@@ -49,15 +49,12 @@ class Pipeline:
         self.resets = 0
 
     def _look(self, scene) -> dict:
-        spikes = scene.spikes if (scene.magnets and scene.spikes.enabled) else None
-        return dict(
-            spikes_cfg=spikes,
-            material=scene.material,
-            # method "external": the H handed over is the applied field, not the field in the fluid
-            applied_field=scene.magnetization.method == "external",
-            aa=bool(self.render_cfg.aa),
-            gravity=float(np.linalg.norm(scene.solver.gravity)) or 9.81,
-        )
+        from .. import spikes
+
+        # method "external": the H handed over is the applied field, not the field in the fluid
+        model = spikes.spike_model(scene.material, scene.spikes, float(np.linalg.norm(scene.solver.gravity)) or 9.81,
+                                   applied_field=scene.magnetization.method == "external") if scene.magnets else None
+        return dict(spike_model=model, aa=bool(self.render_cfg.aa))
 
     # ---- life cycle ------------------------------------------------------------------------
     def shape(self, scene=None) -> tuple:

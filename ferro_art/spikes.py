@@ -202,20 +202,17 @@ def lean_direction(d, n, lean: float = LEAN):
     return e / np.linalg.norm(e, axis=1, keepdims=True)
 
 
-def pattern_coordinates(p, d, origin, n):
-    """Planform coordinates (u, v) of points p for local spike directions d (numpy twin of the
-    march kernel): p is carried along d onto the plane through origin normal to the mean
-    direction n. Invariant along d, so the surface point b moves to b + h(u, v) d exactly.
+def pattern_coordinates(p, origin, n):
+    """Planform coordinates (u, v) of points p (numpy twin of the march kernel): p on the plane
+    through origin normal to the mean spike direction n. Invariant along n, so the lattice is
+    regular in metres however high the surface; the surface is displaced along the local
+    (leaning) direction, so a spike is a cone sheared along it with its tip on the lattice.
     """
     p = np.atleast_2d(np.asarray(p, float))
-    d = np.atleast_2d(np.asarray(d, float))
-    d = d / np.linalg.norm(d, axis=1, keepdims=True)
     n = np.asarray(n, float) / np.linalg.norm(n)
     rel = p - np.asarray(origin, float)
-    dn = np.maximum(d @ n, 0.3)
-    pp = rel - ((rel @ n) / dn)[:, None] * d
     e1, e2 = planform_axes(n)
-    return pp @ e1, pp @ e2
+    return rel @ e1, rel @ e2
 
 
 def spike_displacement(u, v, k, height, w_square=0.0, sharpness: float = 1.5):

@@ -95,3 +95,54 @@ def test_no_diffuse_light(default_still):
         r.configure(old, r.spike_model)
     # (measured: medians within 1 level; a 3 % albedo diffuse term moves them 10 levels apart)
     assert abs(np.median(y[0]) - np.median(y[1])) < 3.0
+
+
+def _lattice(grid):
+    """Spike tips of the default still's implicit surface at render.grid = grid (64 x 36 frame:
+    the geometry does not depend on the frame size)."""
+    from ferro_art.report import look
+
+    scene = load_preset("presets/default.toml")
+    d = np.load(DATA)
+    model = sp.spike_model(scene.material, scene.spikes, 9.81)
+    cfg = with_changes(render_settings(scene, 64, 36), grid=grid)
+    r = Renderer(cfg, scene.container.size, len(d["x"]), model, particle_spacing=scene.particles.spacing)
+    r.render_numpy(d["x"], d["h"], dt=10.0)
+    xs, ys, z = look.height_map(r, (0.001, 0.049), (0.001, 0.049), 0.00025, (0.002, 0.03), 0.0001)
+    # tips: maxima standing 1.5 mm out of their 2 mm surroundings (spikes here are 2-7 mm tall;
+    # the SPH surface's lumps are < 0.5 mm)
+    tips = look.spike_tips(xs, ys, z, prominence=1.5e-3)
+    return r, tips, look.ratio_at(r, tips), look.hexatic_order(tips)
+
+
+@pytest.fixture(scope="module")
+def lattices():
+    return {g: _lattice(g) for g in (64, 128)}
+
+
+def test_spike_lattice_regular_and_in_metres(lattices):
+    from ferro_art.report import look
+
+    ks = []
+    for grid, (r, tips, ratio, psi) in lattices.items():
+        strong = ratio > 1.2
+        shell = strong & np.isfinite(psi)
+        # hexatic order on the tips where M > 1.2 Mc that have a complete first shell
+        # (measured 0.998 at grids 64 and 128: one lattice in metres; 0.74 is a lattice
+        # jittered by 10 % of its spacing, ~0.3 random points)
+        assert shell.sum() >= 7, grid
+        assert np.mean(psi[shell]) >= 0.7, grid
+        # the lattice's spacing is the wavelength the spike grid asks for, within 2 % (the
+        # height map's 0.25 mm columns place each tip to 0.13 mm of a 9.6 mm spacing)
+        lam = 2.0 * np.pi / r.spike_grid.k
+        assert look.lattice_wavelength(tips[strong]) == pytest.approx(lam, rel=0.02), grid
+        ks.append(r.spike_grid.k)
+        # heights rise towards the strongest field: tip height ranks follow M / Mc ranks
+        rank = lambda a: np.argsort(np.argsort(a))  # noqa: E731
+        rho = np.corrcoef(rank(tips[:, 2]), rank(ratio))[0, 1]
+        assert rho > 0.8, (grid, rho)
+    # spikes in metres, not grid cells: the wavelength and the strongly spiked extent do not
+    # depend on render.grid (the field is averaged over a Gaussian of lambda_c / 4 in metres)
+    assert ks[0] == pytest.approx(ks[1], rel=0.01)
+    n_strong = [int((ratio > 1.2).sum()) for _, _, ratio, _ in lattices.values()]
+    assert abs(n_strong[0] - n_strong[1]) <= 1, n_strong

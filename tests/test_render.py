@@ -189,7 +189,7 @@ def test_spikes_tilt_with_inclined_field(scene):
     r.render_numpy(P, uniform_field(len(P), 1.5, tilt))
     # root of F along the line b + s d: the displaced point moves along d by h(u, v)
     s = np.linspace(-0.5 * a, 1.2 * a, 1200)
-    u, v = sp.pattern_coordinates(b, np.tile(d, (len(b), 1)), sg.origin, sg.mean_dir)
+    u, v = sp.pattern_coordinates(b, sg.origin, sg.mean_dir)
     expect = sp.spike_displacement(u, v, sg.k, a)
     got = []
     for i in range(len(b)):

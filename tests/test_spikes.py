@@ -214,19 +214,22 @@ def test_zero_mean_displacement_keeps_volume():
 
 
 def test_pattern_coordinates_invariant_along_direction():
-    # (u, v) do not change along d: the flat-surface point b moves to b + h d exactly,
-    # so spikes stand along an inclined field
+    # (u, v) do not change along the mean direction n: a point b of a flat surface normal to n
+    # moves to b + h n exactly, and the lattice is the same at any height (the mound)
     rng = np.random.default_rng(1)
     d = np.array([np.sin(0.5), 0.0, np.cos(0.5)])  # 29 deg from vertical
     b = rng.uniform(0, 0.05, (50, 3))
     b[:, 2] = 0.009
-    dd = np.tile(d, (50, 1))
-    u0, v0 = sp.pattern_coordinates(b, dd, (0.025, 0.025, 0.009), d)
-    u1, v1 = sp.pattern_coordinates(b + 0.004 * dd, dd, (0.025, 0.025, 0.009), d)
+    u0, v0 = sp.pattern_coordinates(b, (0.025, 0.025, 0.009), d)
+    u1, v1 = sp.pattern_coordinates(b + 0.004 * d, (0.025, 0.025, 0.009), d)
     assert np.allclose(u0, u1, atol=1e-12) and np.allclose(v0, v1, atol=1e-12)
-    # vertical motion does change them (the test can fail if d were ignored)
-    u2, _ = sp.pattern_coordinates(b + [0, 0, 0.004], dd, (0.025, 0.025, 0.009), d)
+    # vertical motion does change them (the test can fail if n were ignored)
+    u2, _ = sp.pattern_coordinates(b + [0, 0, 0.004], (0.025, 0.025, 0.009), d)
     assert np.max(np.abs(u2 - u0)) > 1e-3
+    # lateral distances are metres on the plane: two points 5 mm apart along e1 are 5 mm apart
+    e1, _ = sp.planform_axes(d)
+    ua, _ = sp.pattern_coordinates([b[0], b[0] + 0.005 * e1], (0.025, 0.025, 0.009), d)
+    assert ua[1] - ua[0] == pytest.approx(0.005)
     # lean: full deviation at lean = 1, none at 0
     e = sp.lean_direction([[0.0, 0.0, 1.0]], [0.6, 0.0, 0.8], 0.0)
     assert np.allclose(e[0], [0.6, 0.0, 0.8])

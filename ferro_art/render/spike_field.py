@@ -5,10 +5,10 @@ direction; here they are read trilinearly and the procedural planform is evaluat
 eq. 14 hexagons or the eq.-13 square pattern (``ferro_art.spikes`` has the numpy twins), shaped
 to cones with rounded bases (``spikes.spike_profile``, q = 1.5) and made zero-mean.
 
-The pattern coordinates (u, v) are those of p carried along the local direction d onto the plane
-through the lattice origin normal to the mean spike direction n, so they do not change along d
-and a point b of the flat surface goes exactly to b + h d: spikes stand along the field (paper
-section 3.3), on one lattice over the whole region.
+The pattern coordinates (u, v) are those of p on the plane normal to the mean spike direction n
+(the lattice is regular in metres over the whole region, however high the mound), and the
+surface is displaced along the local, leaning field direction d: spikes lean with the field
+(paper section 3.3) with their tips on the lattice.
 """
 import math
 
@@ -67,10 +67,13 @@ class SpikeField:
                 # small magnet's diverging field (50 deg at the rim) shears the outer cones into
                 # fins (spikes.LEAN)
                 d = (n + prm.lean * (d - n)).normalized(1e-12)
-                dn = ti.max(d.dot(n), 0.3)  # fields within 73 deg of n; beyond, clamped
-                pp = rel - (rel.dot(n) / dn) * d
-                u = pp.dot(prm.e1)
-                v = pp.dot(prm.e2)
+                # pattern coordinates: p projected along n (e1, e2 are normal to n), so the tips
+                # stand on one regular lattice however high the surface (the mound) and however
+                # far the field leans; a spike displaced along the leaning d is then a cone
+                # sheared along d whose tip lies on the lattice point. (Projecting along d onto a
+                # plane instead shrinks the lattice wherever the surface is off that plane.)
+                u = rel.dot(prm.e1)
+                v = rel.dot(prm.e2)
                 k = prm.k
                 w = 0.0
                 if prm.pattern == 2:

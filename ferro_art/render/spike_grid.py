@@ -22,6 +22,20 @@ from .surface import BLOCK
 _FIXED = float(1 << 24)  # fixed-point scale for deposits (i64)
 _HCLAMP = 1000.0  # |H| / H_ref clamp before the fixed-point deposit (overflow guard)
 FILL_PASSES = 4  # coarse cells of air filled above the fluid (4 x 4 surface cells)
+# Spike geometry in metres, not grid cells: the field is averaged, and the height's edge ramped,
+# by a Gaussian of this many onset wavelengths (sigma), whatever render.grid (the node spacing)
+SMOOTH_WAVELENGTHS = 0.25
+MAX_TAPS = 12  # Gaussian radius cap in nodes (3 sigma at render.grid 256 is 9)
+
+
+def gaussian_taps_m(sigma_m: float, dx: float, minus_var_cells: float = 0.0) -> np.ndarray:
+    """Normalised 1-D taps of a Gaussian of sigma_m metres on nodes dx apart; minus_var_cells:
+    variance (in nodes^2) the samples already carry (a trilinear deposit adds 1/6), taken off."""
+    s2 = max((sigma_m / dx) ** 2 - minus_var_cells, 1e-6)
+    r = min(MAX_TAPS, max(1, int(math.ceil(3.0 * math.sqrt(s2)))))
+    t = np.arange(-r, r + 1, dtype=float)
+    w = np.exp(-0.5 * t * t / s2)
+    return w / w.sum()
 
 
 @ti.func
@@ -45,7 +59,6 @@ class SpikeGrid:
         self.surf = surface
         self.shape = tuple(b + 1 for b in surface.block_shape)
         self.dxc = surface.dx * BLOCK
-        self.configure(model)
         self.wsum = ti.field(ti.i64, shape=self.shape)
         self.hsum = ti.Vector.field(3, ti.i64, shape=self.shape)
         self.ratio = ti.field(ti.f32, shape=self.shape)  # M / Mc
@@ -62,6 +75,15 @@ class SpikeGrid:
         self.stats = ti.field(ti.i64, shape=10)  # sum h, h ratio, h x, h y, h z, max h, h dx, h dy, h dz, max smoothed h
         self.dxc_v = ti.Vector(list(self.dxc.astype(np.float32)))
         self.n_v = ti.Vector(list(self.shape))
+        # the Gaussian in metres: the field's weight and weighted H (float), a scratch pair, and
+        # the taps per axis (field average; height ramp)
+        self.wf = ti.field(ti.f32, shape=self.shape)
+        self.hf = ti.Vector.field(3, ti.f32, shape=self.shape)
+        self.wf_b = ti.field(ti.f32, shape=self.shape)
+        self.hf_b = ti.Vector.field(3, ti.f32, shape=self.shape)
+        self.h_b = ti.field(ti.f32, shape=self.shape)
+        self.taps = ti.field(ti.f32, shape=(2, 3, 2 * MAX_TAPS + 1))
+        self.configure(model)
         # per-frame pattern parameters (smoothed): k, origin
         self.k = 2.0 * math.pi / self.lambda_c
         self.origin = None
@@ -74,6 +96,16 @@ class SpikeGrid:
         self.model = model
         self.Mc, self.lambda_c = model.Mc, model.lambda_c
         self.h_ref = model.h_ref  # |H| giving M = Mc
+        sigma = SMOOTH_WAVELENGTHS * self.lambda_c
+        taps = np.zeros((2, 3, 2 * MAX_TAPS + 1), np.float32)
+        self.radius = [[0, 0, 0], [0, 0, 0]]
+        for a in range(3):
+            for j, minus in enumerate((1.0 / 6.0, 0.0)):  # 0: the deposited field, 1: the height
+                t = gaussian_taps_m(sigma, float(self.dxc[a]), minus)
+                r = len(t) // 2
+                taps[j, a, MAX_TAPS - r:MAX_TAPS + r + 1] = t
+                self.radius[j][a] = r
+        self.taps.from_numpy(taps)
 
     @ti.kernel
     def _clear(self):
@@ -110,13 +142,58 @@ class SpikeGrid:
                 J[a] = 2 * m[a] - J[a]
         return J
 
+    @ti.func
+    def _clamped(self, J):
+        # walls mirror the fluid (as the surface grid's blur does): node -1 is node 1
+        m = self.n_v - 1
+        for a in ti.static(range(3)):
+            if J[a] < 0:
+                J[a] = -J[a]
+            if J[a] > m[a]:
+                J[a] = 2 * m[a] - J[a]
+            J[a] = ti.min(ti.max(J[a], 0), m[a])
+        return J
+
+    @ti.kernel
+    def _to_float(self):
+        for I in ti.grouped(self.wsum):
+            self.wf[I] = ti.cast(self.wsum[I], ti.f32) / _FIXED
+            self.hf[I] = ti.Vector([ti.cast(self.hsum[I][a], ti.f32) for a in range(3)]) / _FIXED
+
+    @ti.kernel
+    def _blur_field(self, sw: ti.template(), sh: ti.template(), dw: ti.template(), dh: ti.template(),
+                    axis: ti.template(), r: ti.i32):
+        for I in ti.grouped(sw):
+            w = 0.0
+            h = ti.Vector([0.0, 0.0, 0.0])
+            for t in range(-r, r + 1):
+                J = I
+                J[axis] += t
+                J = self._clamped(J)
+                c = self.taps[0, axis, MAX_TAPS + t]
+                w += c * sw[J]
+                h += c * sh[J]
+            dw[I] = w
+            dh[I] = h
+
+    @ti.kernel
+    def _blur_height(self, src: ti.template(), dst: ti.template(), axis: ti.template(), r: ti.i32):
+        for I in ti.grouped(src):
+            acc = 0.0
+            for t in range(-r, r + 1):
+                J = I
+                J[axis] += t
+                acc += self.taps[1, axis, MAX_TAPS + t] * src[self._clamped(J)]
+            dst[I] = acc
+
     @ti.kernel
     def _finalize(self, w_min: ti.f32):
         # field per node; direction flipped to the outward side (see below)
         for I in ti.grouped(self.wsum):
             w = ti.cast(self.wsum[I], ti.f32) / _FIXED
             if w > w_min:
-                hv = ti.Vector([ti.cast(self.hsum[I][a], ti.f32) for a in range(3)]) / (_FIXED * w)
+                # the field: the Gaussian average in metres (validity from the node's own weight)
+                hv = self.hf_b[I] / ti.max(self.wf_b[I], 1e-12)
                 mag = hv.norm()
                 # inward normal from the fine fluid fraction, which mirrors at the container
                 # walls: only free surfaces have a gradient (fluid against the glass has none)
@@ -222,22 +299,15 @@ class SpikeGrid:
             self.dir[I] = self.dir_b[I]
 
     @ti.kernel
-    def _smooth_height(self):
-        # [1 2 1]^3 / 64 filter: the on/off jump at the edge of the spiked region becomes a
-        # ramp over two coarse cells instead of a wall
+    def _pack(self):
+        # height (ramped by the Gaussian in metres: the on/off jump at the edge of the spiked
+        # region becomes a ramp of ~a wavelength instead of a wall) with the direction
         for I in ti.grouped(self.height):
-            acc = 0.0
-            for c in ti.grouped(ti.ndrange(3, 3, 3)):
-                w = 1.0
-                for a in ti.static(range(3)):
-                    w *= 2.0 if c[a] == 1 else 1.0
-                J = ti.min(ti.max(I + c - 1, 0), self.n_v - 1)
-                acc += w * self.state_height[J]
-            self.height[I] = acc / 64.0
             d = self.dir[I]
-            self.height_dir[I] = ti.Vector([acc / 64.0, d[0], d[1], d[2]])
+            hh = self.height[I]
+            self.height_dir[I] = ti.Vector([hh, d[0], d[1], d[2]])
             if self.valid[I] >= 2:  # what the march samples near the surface
-                ti.atomic_max(self.stats[9], ti.cast(acc / 64.0 / self.dxc_v[2] * 4096.0 + 1.0, ti.i64))
+                ti.atomic_max(self.stats[9], ti.cast(hh / self.dxc_v[2] * 4096.0 + 1.0, ti.i64))
 
     def reset(self):
         """Forget the spike state (all off, flat)."""
@@ -255,6 +325,13 @@ class SpikeGrid:
         self._clear()
         if h is not None and n > 0:
             self._deposit(x, h, n, 1.0 / self.h_ref)
+        self._to_float()
+        rf, rh = self.radius
+        # separable Gaussian of the deposit, x -> y -> z (fields are named, not swapped: a kernel
+        # binds the fields it was compiled with)
+        self._blur_field(self.wf, self.hf, self.wf_b, self.hf_b, 0, rf[0])
+        self._blur_field(self.wf_b, self.hf_b, self.wf, self.hf, 1, rf[1])
+        self._blur_field(self.wf, self.hf, self.wf_b, self.hf_b, 2, rf[2])  # _finalize reads the _b pair
         self._finalize(0.05)  # nodes with < 5 % of a particle's weight count as air
         a = (self.ratio, self.dir, self.valid)
         b = (self.ratio_b, self.dir_b, self.valid_b)
@@ -268,7 +345,10 @@ class SpikeGrid:
         hpr = m.beta * self.lambda_c  # height per (M / Mc): SpikeModel.height
         cap = m.cap * self.lambda_c
         self._update_state(dt_over_tau, 1.0 - m.hysteresis, hpr, cap)
-        self._smooth_height()
+        self._blur_height(self.state_height, self.height, 0, rh[0])
+        self._blur_height(self.height, self.h_b, 1, rh[1])
+        self._blur_height(self.h_b, self.height, 2, rh[2])
+        self._pack()
         st = self.stats.to_numpy().astype(np.float64) / 4096.0
         # the largest smoothed height at surface/air nodes; interior nodes (stronger field nearer
         # the magnet) enter the trilinear height at the surface too: 25 % margin, at most the cap

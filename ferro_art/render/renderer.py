@@ -28,6 +28,7 @@ _NO_SPIKES = sp.spike_model(
     dict(rest_density=1200.0, outer_density=1.2, surface_tension=0.025, susceptibility=1.0),
     dict(enabled=True, beta=0.3, pattern="auto", square_above=3.0, wavelength_exponent=0.25,
          time_constant=0.15, hysteresis=0.1))
+FLATTEN = 2.5  # sigma of the wide surface field, in particle spacings (surface.SurfaceGrid)
 _PATTERNS = {"auto": 0, "hexagonal": 1, "square": 2}
 
 
@@ -109,7 +110,9 @@ class Renderer:
     # ------------------------------------------------------------------ setup
     def _build(self, spacing):
         self.spacing = spacing
-        self.surface = SurfaceGrid(self.size, int(self.cfg.grid), spacing, self.smoothing)
+        # flatten: SPH noise on a still pool takes the wide field's level (surface.py); the heap,
+        # spikes and droplets keep the fine one (still pool 0.045 -> 0.029 spacings RMS)
+        self.surface = SurfaceGrid(self.size, int(self.cfg.grid), spacing, self.smoothing, flatten=FLATTEN)
         self.spike_grid = SpikeGrid(self.surface, self.spike_model or _NO_SPIKES)
         self.marcher = RayMarcher(self.surface, self.spike_grid, self.width, self.height)
 

@@ -17,6 +17,29 @@ wall or the floor has phi ~ 1 there instead of 1/2 (no gap along the glass).
 
 All buffers are allocated once (``__init__``) and reused frame to frame; only the part of the
 grid within the particles' bounding box (plus the blur radius) is rewritten.
+
+Flattening (``flatten > 0``, issue 11: a resting pool renders flat): besides the fine field
+phi_S (Gaussian, sigma_S = ``smoothing`` spacings) a wide one phi_L is built from the same deposit
+(three box passes per axis, a Gaussian of sigma_L = ``flatten`` spacings to 1 %, whose cost does
+not grow with the width: running sums), and the detail d = phi_S - phi_L is cored::
+
+    phi = phi_S - b(phi_S) d tau^2 / (d^2 + tau^2),   b(p) = clamp(4 p (1 - p), 0, 1)
+
+Small detail (|d| << tau: the SPH particle noise on a flat surface, a few hundredths of phi) is
+replaced by the wide field; large detail (|d| >> tau: a heap, a droplet, a thin sheet, an edge) is
+kept, so the large scale keeps the fine field's shape (no bias as |d| grows: the removed part
+falls off as tau^2 / d). b limits the change to the band around the surface (phi = phi_S in the bulk and in the
+air, so the written region stays the fine field's). Measured on a settled 6,534-particle pool
+(tests/test_surface_smooth.py): surface height RMS 0.045 -> 0.029 spacings, slope RMS 1.9 -> 1.0
+degrees, a 4 mm Gaussian mound's height unchanged to 0.2 % of it. Lipschitz: |phi - phi_S| <= tau/2
+and |grad phi| <= f / (sigma_S sqrt(2 pi)), f = :func:`flatten_lipschitz_factor` (1.21 for the
+defaults: the coring's slope reaches 9/8 near |d| = sqrt(3) tau); ``sigma`` is sigma_S / f so that
+the ray marcher's bound 1 / (sigma sqrt(2 pi)) stays true (measured on the still pool with a mound:
+0.88 of it; the plain Gaussian reaches 1.12 of its own bound where the pool is compressed).
+
+Speed: the Gaussian passes run unrolled with constant taps (the mirrored/guarded form only near
+the walls and the region's ends): 0.61 of the earlier build's time at the default preset's size;
+with flattening 1.00 of it (benchmarks/bench_surface.py).
 """
 
 import math
@@ -27,6 +50,73 @@ import taichi as ti
 ISO = 0.5  # surface level of the fluid fraction
 _FIXED = 1 << 16  # fixed-point scale of one particle's trilinear weight (i32 deposit)
 BLOCK = 4  # nodes per edge of an acceleration block (empty-space skipping)
+FLATTEN = 2.5  # recommended wide sigma (spacings) of the flattening (SurfaceGrid(flatten=FLATTEN))
+FLATTEN_TAU = 0.05  # coring threshold on phi_S - phi_L (fluid fraction)
+BOX_PASSES = 3  # box filters per axis that make the wide Gaussian
+
+
+def box_widths(sigma_cells: float, n: int = BOX_PASSES) -> list:
+    """Odd box widths whose n-fold convolution has variance sigma_cells^2 (as near as odd widths give)."""
+    s2 = float(sigma_cells) ** 2
+    wl = int(math.floor(math.sqrt(12.0 * s2 / n + 1.0)))
+    wl -= 1 if wl % 2 == 0 else 0
+    wl = max(wl, 1)
+    m = int(round((12.0 * s2 - n * wl * wl - 4 * n * wl - 3 * n) / (-4.0 * wl - 4.0)))
+    m = min(max(m, 0), n)
+    return [wl] * m + [wl + 2] * (n - m)
+
+
+def box_kernel_peak(widths) -> float:
+    """Largest tap of the convolution of the boxes (per node; the taps sum to 1)."""
+    k = np.ones(1)
+    for w in widths:
+        k = np.convolve(k, np.ones(w) / w)
+    return float(k.max())
+
+
+def flatten_lipschitz_factor(tau: float, ratio: float) -> float:
+    """max |grad phi| / max |grad phi_S| of the cored field, ratio = max|grad phi_L| / max|grad phi_S|.
+
+    grad phi = (1 - b's - b s') grad phi_S + b s' grad phi_L (s the removed detail, s' = ds/dd,
+    b' = db/dp): the bound is the largest |1 - b's - b s'| + ratio |b s'| over p in [0, 1] and
+    any d (the removed detail is odd in d and negligible beyond |d| = 1).
+    """
+    p = np.linspace(0.0, 1.0, 801)[:, None]
+    d = np.linspace(-1.0, 1.0, 8001)[None, :]
+    t2 = tau * tau
+    s = d * t2 / (d * d + t2)
+    ds = t2 * (t2 - d * d) / (d * d + t2) ** 2
+    b = np.clip(4.0 * p * (1.0 - p), 0.0, 1.0)
+    db = 4.0 - 8.0 * p
+    f = np.abs(1.0 - db * s - b * ds) + ratio * np.abs(b * ds)
+    return float(f.max()) * 1.01  # 1 % for the sampling of p and d
+
+
+def _reflect_idx(idx, m):
+    idx = np.where(idx < 0, -idx, idx)
+    idx = np.where(idx > m - 1, 2 * (m - 1) - idx, idx)
+    return np.clip(idx, 0, m - 1)
+
+
+def box_blur_numpy(field, dx, sigma):
+    """Numpy twin of the wide blur: BOX_PASSES reflecting box filters per axis (x, then y, then z)."""
+    out = np.asarray(field, float)
+    for axis in range(3):
+        m = out.shape[axis]
+        for w in box_widths(sigma / dx[axis]):
+            r = w // 2
+            acc = np.zeros_like(out)
+            for t in range(-r, r + 1):
+                acc += np.take(out, _reflect_idx(np.arange(m) + t, m), axis=axis)
+            out = acc / w
+    return out
+
+
+def flatten_numpy(phi_s, phi_l, tau=FLATTEN_TAU):
+    """The coring of the detail d = phi_S - phi_L in the band around the surface (see the module doc)."""
+    d = phi_s - phi_l
+    b = np.clip(4.0 * phi_s * (1.0 - phi_s), 0.0, 1.0)
+    return phi_s - b * d * tau * tau / (d * d + tau * tau)
 
 
 def gaussian_taps(sigma_cells: float, radius: int) -> np.ndarray:
@@ -47,8 +137,12 @@ def grid_shape(container_size, cells_longest: int):
     return tuple(int(c) + 1 for c in cells), dx
 
 
-def fluid_fraction_numpy(positions, particle_volume, container_size, cells_longest, sigma):
-    """Numpy twin of :class:`SurfaceGrid` (deposit + reflecting Gaussian), for tests."""
+def fluid_fraction_numpy(positions, particle_volume, container_size, cells_longest, sigma,
+                         flatten_sigma=0.0, tau=FLATTEN_TAU):
+    """Numpy twin of :class:`SurfaceGrid` (deposit + reflecting Gaussian), for tests.
+
+    sigma: the Gaussian's sigma (m); flatten_sigma: the wide sigma (m) of the flattening, 0: none.
+    """
     shape, dx = grid_shape(container_size, cells_longest)
     n = np.array(shape)
     g = np.clip(np.asarray(positions, float) / dx, 0.0, n - 1 - 1e-4)
@@ -61,6 +155,7 @@ def fluid_fraction_numpy(positions, particle_volume, container_size, cells_longe
                 w = (f[:, 0] if a else 1 - f[:, 0]) * (f[:, 1] if b else 1 - f[:, 1]) * (f[:, 2] if c else 1 - f[:, 2])
                 np.add.at(mass, (i0[:, 0] + a, i0[:, 1] + b, i0[:, 2] + c), w)
     mass *= particle_volume / np.prod(dx)
+    deposit = mass
     for axis in range(3):
         s = sigma / dx[axis]
         r = max(1, int(math.ceil(3.0 * s)))
@@ -73,6 +168,8 @@ def fluid_fraction_numpy(positions, particle_volume, container_size, cells_longe
             idx = np.where(idx > m - 1, 2 * (m - 1) - idx, idx)
             out += taps[t + r] * np.take(mass, idx, axis=axis)
         mass = out
+    if flatten_sigma > 0.0:
+        mass = flatten_numpy(mass, box_blur_numpy(deposit, dx, flatten_sigma), tau)
     return mass
 
 
@@ -82,15 +179,19 @@ class SurfaceGrid:
 
     container_size: (Lx, Ly, Lz) m; cells_longest: cells along the longest side (render.grid);
     particle_spacing: the fluid's particle spacing (sets each particle's volume s^3 and the
-    default smoothing); smoothing: Gaussian sigma in units of the spacing.
+    default smoothing); smoothing: Gaussian sigma in units of the spacing; flatten: the wide sigma
+    of the flattening in spacings (0: none, the plain Gaussian; :data:`FLATTEN` recommended).
+    ``sigma`` (m) is the Gaussian's with flatten = 0; with flattening the smaller value that keeps
+    |grad phi| <= 1 / (sigma sqrt(2 pi)) true (``sigma_fine`` is the Gaussian's).
     """
 
-    def __init__(self, container_size, cells_longest: int, particle_spacing: float, smoothing: float = 0.8):
+    def __init__(self, container_size, cells_longest: int, particle_spacing: float, smoothing: float = 0.8,
+                 flatten: float = 0.0):
         self.size = np.asarray(container_size, float)
         self.shape, self.dx = grid_shape(self.size, cells_longest)
         self.spacing = float(particle_spacing)
         self.particle_volume = self.spacing**3
-        self.sigma = smoothing * self.spacing
+        self.sigma_fine = self.sigma = smoothing * self.spacing
         self.radius = []
         taps = []
         for a in range(3):
@@ -106,6 +207,7 @@ class SurfaceGrid:
             r = self.radius[a]
             tap_arr[a, rmax - r : rmax + r + 1] = taps[a]
         self.rmax = rmax
+        self._tap_arr = tap_arr  # f32: the unrolled interior loops use the same taps as the field
 
         self.mass = ti.field(ti.i32, shape=self.shape)
         self.phi = ti.field(ti.f32, shape=self.shape)
@@ -123,6 +225,22 @@ class SurfaceGrid:
         self.amp_tmp = ti.field(ti.f32, shape=self.block_shape)
         self.dx_v = ti.Vector(list(self.dx.astype(np.float32)))
         self.n_v = ti.Vector(list(self.shape))
+        self.flatten = float(flatten)
+        self.flatten_tau = FLATTEN_TAU
+        if self.flatten > 0.0:
+            self.sigma_wide = max(self.flatten * self.spacing, self.sigma_fine)
+            self.box = [box_widths(self.sigma_wide / self.dx[a]) for a in range(3)]
+            self.wide = ti.field(ti.f32, shape=self.shape)  # phi_L (and ping-pong buffer)
+            self.wtmp = ti.field(ti.f32, shape=self.shape)
+            # |grad phi_L| per axis <= the box kernel's peak tap / dx (unimodal taps, phi in [0, 1]);
+            # sqrt(3) for any direction. phi_S: 1 / (sigma_S sqrt(2 pi)).
+            bl = math.sqrt(3.0) * max(box_kernel_peak(self.box[a]) / self.dx[a] for a in range(3))
+            bs = 1.0 / (self.sigma_fine * math.sqrt(2.0 * math.pi))
+            self.lipschitz_factor = flatten_lipschitz_factor(self.flatten_tau, bl / bs)
+            self.sigma = self.sigma_fine / self.lipschitz_factor
+        else:
+            self.sigma_wide = 0.0
+            self.lipschitz_factor = 1.0
         self._prev = (np.zeros(3, int), np.array(self.shape))  # region written last frame
         self._prev_bbox = (np.zeros(3, int), np.array(self.shape))  # nodes deposited last frame
         self.region = self._prev
@@ -172,35 +290,146 @@ class SurfaceGrid:
     @ti.kernel
     def _blur_x(self, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32), unit: ti.f32):
         # mass (fixed point) -> phi, along x; unit converts to fluid fraction
-        r = self.radius_x
+        r = ti.static(self.radius[0])
         for i, j, k in ti.ndrange((lo[0], hi[0]), (lo[1], hi[1]), (lo[2], hi[2])):
             acc = 0.0
-            for t in range(-r, r + 1):
-                ii = self._reflect(i + t, self.n_v[0])
-                acc += self.taps[0, t + self.rmax] * ti.cast(self.mass[ii, j, k], ti.f32)
+            if i - r >= 0 and i + r <= self.n_v[0] - 1:  # away from the walls: unrolled, constant taps
+                for t in ti.static(range(-r, r + 1)):
+                    acc += ti.static(self._tap(0, t)) * ti.cast(self.mass[i + t, j, k], ti.f32)
+            else:
+                for t in ti.static(range(-r, r + 1)):
+                    ii = self._reflect(i + t, self.n_v[0])
+                    acc += ti.static(self._tap(0, t)) * ti.cast(self.mass[ii, j, k], ti.f32)
             self.phi[i, j, k] = acc * unit
 
     @ti.kernel
-    def _blur_y(self, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32), src_lo: ti.i32, src_hi: ti.i32):
-        r = self.radius_y
+    def _blur_y(self, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32), zlo: ti.i32, zhi: ti.i32):
+        # phi -> tmp along y. phi is 0 outside the rows the x pass wrote (everything outside the
+        # last region was zeroed), so no guard is needed; layers outside [zlo, zhi) (the x pass's)
+        # get 0 without reading, so that the z pass finds no stale values in [lo[2], hi[2])
+        r = ti.static(self.radius[1])
         for i, j, k in ti.ndrange((lo[0], hi[0]), (lo[1], hi[1]), (lo[2], hi[2])):
             acc = 0.0
-            for t in range(-r, r + 1):
-                jj = self._reflect(j + t, self.n_v[1])
-                if jj >= src_lo and jj < src_hi:  # the x pass left 0 outside the particles' rows
-                    acc += self.taps[1, t + self.rmax] * self.phi[i, jj, k]
+            if k >= zlo and k < zhi:
+                if j - r >= 0 and j + r <= self.n_v[1] - 1:  # away from the walls: unrolled, constant taps
+                    for t in ti.static(range(-r, r + 1)):
+                        acc += ti.static(self._tap(1, t)) * self.phi[i, j + t, k]
+                else:
+                    for t in ti.static(range(-r, r + 1)):
+                        acc += ti.static(self._tap(1, t)) * self.phi[i, self._reflect(j + t, self.n_v[1]), k]
             self.tmp[i, j, k] = acc
 
     @ti.kernel
     def _blur_z(self, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32), src_lo: ti.i32, src_hi: ti.i32):
-        r = self.radius_z
+        r = ti.static(self.radius[2])
         for i, j, k in ti.ndrange((lo[0], hi[0]), (lo[1], hi[1]), (lo[2], hi[2])):
             acc = 0.0
-            for t in range(-r, r + 1):
-                kk = self._reflect(k + t, self.n_v[2])
-                if kk >= src_lo and kk < src_hi:
-                    acc += self.taps[2, t + self.rmax] * self.tmp[i, j, kk]
+            if k - r >= src_lo and k + r < src_hi:
+                for t in ti.static(range(-r, r + 1)):
+                    acc += ti.static(self._tap(2, t)) * self.tmp[i, j, k + t]
+            else:
+                for t in ti.static(range(-r, r + 1)):
+                    kk = self._reflect(k + t, self.n_v[2])
+                    inside = kk >= src_lo and kk < src_hi
+                    v = self.tmp[i, j, ti.min(ti.max(kk, src_lo), src_hi - 1)]
+                    acc += ti.static(self._tap(2, t)) * ti.select(inside, v, 0.0)
             self.phi[i, j, k] = acc
+
+    @ti.func
+    def _fetch(self, src: ti.template(), axis: ti.template(), I, j, vlo, vhi):
+        # src at I with I[axis] = j mirrored at the walls; 0 outside [vlo, vhi) along axis (not
+        # written this frame: the value there is 0)
+        m = self.n_v[axis]
+        if j < 0:
+            j = -j
+        if j > m - 1:
+            j = 2 * (m - 1) - j
+        j = ti.min(ti.max(j, 0), m - 1)
+        v = ti.cast(0.0, ti.f64)
+        if j >= vlo and j < vhi:
+            J = I
+            J[axis] = j
+            v = ti.cast(src[J], ti.f64)
+        return v
+
+    @ti.kernel
+    def _box(self, src: ti.template(), dst: ti.template(), axis: ti.template(), r: ti.i32, scale: ti.f64,
+             lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32), vlo: ti.i32, vhi: ti.i32):
+        # box filter of width 2r + 1 along axis by a running sum (f64: exact on the integer deposit,
+        # no drift on floats); one line per thread, lines over the other two axes in [lo, hi),
+        # output along axis in [lo[axis], hi[axis]); order fixed per line: deterministic
+        b = ti.static((axis + 1) % 3)
+        c = ti.static((axis + 2) % 3)
+        for u, v in ti.ndrange((lo[b], hi[b]), (lo[c], hi[c])):
+            I = ti.Vector([0, 0, 0])
+            I[b] = u
+            I[c] = v
+            i0 = lo[axis]
+            acc = ti.cast(0.0, ti.f64)
+            for t in range(-r, r + 1):
+                acc += self._fetch(src, axis, I, i0 + t, vlo, vhi)
+            for i in range(i0, hi[axis]):
+                if i > i0:
+                    if i - r - 1 >= vlo and i + r < vhi:  # both ends written, no mirror (vlo >= 0, vhi <= m)
+                        A = I
+                        A[axis] = i + r
+                        B = I
+                        B[axis] = i - r - 1
+                        acc += ti.cast(src[A], ti.f64) - ti.cast(src[B], ti.f64)
+                    else:
+                        acc += self._fetch(src, axis, I, i + r, vlo, vhi) - self._fetch(src, axis, I, i - r - 1, vlo, vhi)
+                J = I
+                J[axis] = i
+                dst[J] = ti.cast(acc * scale, ti.f32)
+
+    @ti.kernel
+    def _core(self, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32), tau: ti.f32):
+        # phi = phi_S - b(phi_S) d tau^2 / (d^2 + tau^2), d = phi_S - phi_L (flatten_numpy)
+        t2 = tau * tau
+        for i, j, k in ti.ndrange((lo[0], hi[0]), (lo[1], hi[1]), (lo[2], hi[2])):
+            p = self.phi[i, j, k]
+            d = p - self.wide[i, j, k]
+            w = ti.min(ti.max(4.0 * p * (1.0 - p), 0.0), 1.0)
+            self.phi[i, j, k] = p - w * d * t2 / (d * d + t2)
+
+    def _flatten(self, blo, bhi, lo, hi, unit):
+        """phi_L over the region [lo, hi) from the deposit (nodes [blo, bhi)), then the coring."""
+        V = lambda a: ti.Vector([int(v) for v in a])  # noqa: E731
+        shape = np.array(self.shape)
+        # per axis: the output range of each pass (what the next needs, within where it can be
+        # non-zero) and the range its input was written over
+        out = []
+        for a in range(3):
+            rs = [w // 2 for w in self.box[a]]
+            nz = []
+            c = 0
+            for r in rs:
+                c += r
+                nz.append((max(blo[a] - c, 0), min(bhi[a] + c, shape[a])))
+            o = [None] * len(rs)
+            need = (lo[a], hi[a])
+            for p_ in range(len(rs) - 1, -1, -1):
+                o[p_] = (max(need[0], nz[p_][0]), min(need[1], nz[p_][1]))
+                need = (need[0] - rs[p_], need[1] + rs[p_])
+            out.append((rs, o))
+        cur_lo, cur_hi = list(blo), list(bhi)  # line ranges: processed axes final, others the deposit's
+        src = self.mass
+        bufs = (self.wide, self.wtmp)
+        n = 0
+        for a in range(3):
+            rs, o = out[a]
+            vrange = (blo[a], bhi[a])
+            for p_, r in enumerate(rs):
+                llo, lhi = list(cur_lo), list(cur_hi)
+                llo[a], lhi[a] = o[p_]
+                dst = bufs[n % 2]
+                scale = (unit if n == 0 else 1.0) / (2 * r + 1)
+                self._box(src, dst, a, r, scale, V(llo), V(lhi), int(vrange[0]), int(vrange[1]))
+                src, vrange = dst, o[p_]
+                n += 1
+            cur_lo[a], cur_hi[a] = o[-1]
+        assert src is self.wide  # an odd number of passes ends in self.wide
+        self._core(V(lo), V(hi), self.flatten_tau)
 
     @ti.kernel
     def _block_max(self, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32)):
@@ -248,6 +477,10 @@ class SurfaceGrid:
             self.occ[b] = ti.max(self.occ[b], self.occ_tmp2[b])
 
     # ------------------------------------------------------------------ python API
+    def _tap(self, axis, t):
+        """Gaussian tap t (-radius..radius) of an axis, as a Python float (a compile-time constant)."""
+        return float(self._tap_arr[axis, self.rmax + t])
+
     @property
     def radius_x(self):
         return self.radius[0]
@@ -282,8 +515,12 @@ class SurfaceGrid:
             unit = self.particle_volume / float(np.prod(self.dx)) / _FIXED
             # each pass covers only where its output can be non-zero: x spreads along x, ...
             self._blur_x(V([lo[0], blo[1], blo[2]]), V([hi[0], bhi[1], bhi[2]]), unit)
-            self._blur_y(V([lo[0], lo[1], blo[2]]), V([hi[0], hi[1], bhi[2]]), int(blo[1]), int(bhi[1]))
-            self._blur_z(V(lo), V(hi), int(blo[2]), int(bhi[2]))
+            # the y pass also writes 0 in the layers the z pass reads beyond the deposit's (no guard there)
+            zlo, zhi = max(int(blo[2]) - 2 * r[2], 0), min(int(bhi[2]) + 2 * r[2], int(shape[2]))
+            self._blur_y(V([lo[0], lo[1], zlo]), V([hi[0], hi[1], zhi]), int(blo[2]), int(bhi[2]))
+            self._blur_z(V(lo), V(hi), zlo, zhi)
+            if self.flatten > 0.0:
+                self._flatten(blo, bhi, lo, hi, unit)
             self.region = (lo, hi)
         # blocks touching this or last frame's region
         ulo = np.minimum(self.region[0], plo) if self.region[1].any() else plo

@@ -1,7 +1,12 @@
 """Renderer benchmark: ms per stage (surface splat + blur, spikes, march + shade) per frame.
 
     python benchmarks/bench_render.py [--arch cpu|cuda] [--frames 3] [--png DIR]
-                                      [--n N ...] [--res WxH ...] [--tsv FILE]
+                                      [--n N ...] [--res WxH ...] [--tsv FILE] [--still]
+
+``--still``: the default still instead (issue 11's bar: <= 150 ms at 640 x 360 with spikes and AA on
+this CPU): presets/default.toml's fluid and field 1 s after its magnet's closest keyframe
+(tests/data/default_t9.npz), rendered with the preset's [render] settings (camera, grid 96, AA) at
+--res (default 640x360).
 
 Scenes (the brief): a 0.05 m cube container with a pool 0.05 x 0.05 x 0.009 m of particles on
 a lattice of spacing 1.5 mm (6534 particles) or 0.9 mm (31360 particles); without field, and
@@ -66,7 +71,10 @@ def main():
                     help="pools of about N particles (default: spacings 1.5 and 0.9 mm)")
     ap.add_argument("--res", type=res_arg, nargs="+", default=[(640, 360), (1280, 720)], metavar="WxH")
     ap.add_argument("--tsv", default="", help="append bench/arch/N/stage/ms lines to this file")
+    ap.add_argument("--still", action="store_true", help="the default still (presets/default.toml, tests/data/default_t9.npz)")
     args = ap.parse_args()
+    if args.still:
+        return still(args)
     pools = [pool_of(n) for n in args.n] or [(0.0015, 0.009), (0.0009, 0.009)]
     from ferro_art.engine import backend
 
@@ -111,6 +119,39 @@ def main():
                     import imageio.v3 as iio
 
                     iio.imwrite(f"{args.png}/bench_{len(P)}_{w}x{h}_{tag}.png", img)
+
+
+def still(args):
+    from ferro_art.engine import backend
+
+    arch = backend.init(args.arch)
+    import taichi as ti
+    from ferro_art.render.renderer import Renderer
+    from ferro_art.run.pipeline import render_settings
+    from ferro_art.scene import load_preset
+    from ferro_art.spikes import spike_model
+
+    scene = load_preset("presets/default.toml")
+    d = np.load("tests/data/default_t9.npz")
+    x, h = d["x"], d["h"]
+    print(f"arch {arch}; the default still ({len(x)} particles, grid {scene.render.grid}); ms per frame "
+          f"(median of {args.frames})")
+    print(f"{'size':>9} {'aa':>3} {'surface':>8} {'spikes':>7} {'march':>7} {'readback':>8} {'total':>7} {'aa px':>6}")
+    for w, hh in (args.res if args.res != [(640, 360), (1280, 720)] else [(640, 360)]):
+        for aa in (True, False):
+            r = Renderer(render_settings(scene, w, hh), scene.container.size, len(x),
+                         spike_model(scene.material, scene.spikes, 9.81), particle_spacing=scene.particles.spacing, aa=aa)
+            r.render_numpy(x, h, dt=10.0)  # warm-up (compile); spikes grown
+            r.profile = True
+            rows = []
+            for _ in range(args.frames):
+                t0 = time.perf_counter()
+                r.render_numpy(x, h, dt=1 / 30)
+                ti.sync()
+                rows.append(dict(r.timings, total=(time.perf_counter() - t0) * 1e3))
+            med = {k: float(np.median([row[k] for row in rows])) for k in rows[0]}
+            print(f"{w:>4}x{hh:<4} {'on' if aa else 'off':>3} {med['surface']:8.1f} {med['spikes']:7.1f} "
+                  f"{med['march']:7.1f} {med['readback']:8.1f} {med['total']:7.1f} {r.last_aa_pixels:>6}")
 
 
 if __name__ == "__main__":

@@ -78,7 +78,8 @@ def cmd_render(args) -> int:
     health = _health(scene)
     try:
         n = render_to_video(scene, out, frames, fps, width=w, height=h, arch=args.arch, export=args.export, still=args.still,
-                            health=health, strict=args.strict)
+                            health=health, strict=args.strict, still_at=args.still_at, still_size=args.still_size,
+                            sheet=args.contact_sheet)
     finally:
         print(health.summary(), file=sys.stderr)
     print(f"wrote {n} frames to {out}", file=sys.stderr)
@@ -155,7 +156,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--fps", type=float, default=None, help="frames per second (default: render.fps)")
     r.add_argument("--export", choices=("ply", "obj", "ply,obj"), default=None,
                    help="also write per frame: particles (PLY), the surface mesh (OBJ, without the procedural spikes), or both")
-    r.add_argument("--still", default=None, metavar="PNG", help="also save the last frame as a PNG")
+    r.add_argument("--still", default=None, metavar="PNG", help="also save a frame as a PNG (the last, or --still-at's)")
+    r.add_argument("--still-at", type=float, default=None, metavar="SECONDS", help="the still's time (default: the last frame)")
+    r.add_argument("--still-size", type=_size, default=None, metavar="WxH",
+                   help="render the still at this size (e.g. 1920x1080) from the same state")
+    r.add_argument("--contact-sheet", default=None, metavar="PNG", help="also write a contact sheet: 12 frames evenly over the clip")
     r.add_argument("--arch", choices=ARCH_CHOICES, default="auto")
     r.add_argument("--strict", action="store_true",
                    help="a health warning (speed or kinetic energy above what the scene can supply, magnetization "

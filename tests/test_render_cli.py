@@ -38,8 +38,16 @@ def test_render_mp4_has_the_frames_and_size(tmp_path):
     f = tmp_path / "s.toml"
     f.write_text(to_toml(small_scene()))
     out = tmp_path / "o.mp4"
-    r = cli("render", str(f), "--frames", "10", "--out", str(out), "--size", "128x72", "--arch", "cpu", "--export", "ply,obj")
+    still, sheet = tmp_path / "still.png", tmp_path / "sheet.png"
+    r = cli("render", str(f), "--frames", "10", "--out", str(out), "--size", "128x72", "--arch", "cpu", "--export", "ply,obj",
+            "--still", str(still), "--still-at", "0.2", "--still-size", "320x180", "--contact-sheet", str(sheet))
     assert r.returncode == 0, r.stderr[-2000:]
+    import imageio.v3 as iio
+
+    # the still: frame 5 (0.2 s at 24 fps) rendered again at its own size; the sheet: the 10 frames,
+    # 4 across at 320 px wide (3 rows, the last two tiles empty)
+    assert iio.imread(still).shape == (180, 320, 3)
+    assert iio.imread(sheet).shape == (3 * 180, 4 * 320, 3)
     exp = tmp_path / "o_export"
     assert len(list(exp.glob("frame_*.ply"))) == 10 and len(list(exp.glob("surface_*.obj"))) == 10
     obj = (exp / "surface_00009.obj").read_text().splitlines()

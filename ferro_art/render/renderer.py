@@ -151,8 +151,16 @@ class Renderer:
             origin=v3(sg.origin if sg.origin is not None else (0.0, 0.0, 0.0)),
             ndir=v3(sg.mean_dir), e1=v3(e1), e2=v3(e2), lean=float(m.lean),
             mean_hex=sp.profile_mean("hexagonal", m.sharpness), mean_sq=sp.profile_mean("square", m.sharpness),
-            pattern=_PATTERNS[m.pattern], square_above=float(m.square_above), square_band=float(m.square_band),
+            pattern=self._pattern(m), square_above=float(m.square_above), square_band=float(m.square_band),
         )
+
+    def _pattern(self, m):
+        # "auto" where no node reaches the square band's lower edge is hexagonal: the march then
+        # skips the per-sample square weight (a second trilinear read)
+        p = _PATTERNS[m.pattern]
+        if p == 0 and self.spike_grid.max_ratio < m.square_above * (1.0 - m.square_band):
+            p = 1
+        return p
 
     def _tick(self, name, t0):
         if self.profile:

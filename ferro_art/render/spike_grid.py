@@ -72,7 +72,7 @@ class SpikeGrid:
         self.height = ti.field(ti.f32, shape=self.shape)  # the same, smoothed: what is rendered
         # (height, direction) packed for the march: one 16-byte read per node instead of two arrays
         self.height_dir = ti.Vector.field(4, ti.f32, shape=self.shape)
-        self.stats = ti.field(ti.i64, shape=10)  # sum h, h ratio, h x, h y, h z, max h, h dx, h dy, h dz, max smoothed h
+        self.stats = ti.field(ti.i64, shape=11)  # sum h, h ratio, h x, h y, h z, max h, h dx, h dy, h dz, max smoothed h, max ratio
         self.dxc_v = ti.Vector(list(self.dxc.astype(np.float32)))
         self.n_v = ti.Vector(list(self.shape))
         # the Gaussian in metres: the field's weight and weighted H (float), a scratch pair, and
@@ -88,6 +88,7 @@ class SpikeGrid:
         self.k = 2.0 * math.pi / self.lambda_c
         self.origin = None
         self.max_height = 0.0
+        self.max_ratio = 0.0
         self.mean_dir = np.array([0.0, 0.0, 1.0])
 
     def configure(self, model):
@@ -255,7 +256,7 @@ class SpikeGrid:
     def _update_state(self, dt_over_tau: ti.f32, off_ratio: ti.f32, height_per_ratio: ti.f32, cap: ti.f32):
         # hysteresis + first-order growth/decay (numpy twins: spikes.hysteresis_on, update_amplitude)
         decay = ti.exp(-dt_over_tau)
-        for a in range(10):
+        for a in range(11):
             self.stats[a] = 0
         for I in ti.grouped(self.state_height):
             r = self.ratio[I]
@@ -270,6 +271,8 @@ class SpikeGrid:
             if h < 1e-9:
                 h = 0.0
             self.state_height[I] = h
+            if self.valid[I] >= 1:
+                ti.atomic_max(self.stats[10], ti.cast(r * 4096.0, ti.i64))
             if h > 0.0 and self.valid[I] >= 2:  # statistics of the surface (and air) nodes only
                 hq = h / self.dxc_v[2]  # height in coarse cells, fixed point
                 ti.atomic_add(self.stats[0], ti.cast(hq * 4096.0, ti.i64))
@@ -319,6 +322,7 @@ class SpikeGrid:
         self.k = 2.0 * math.pi / self.lambda_c
         self.mean_dir = np.array([0.0, 0.0, 1.0])
         self.max_height = 0.0
+        self.max_ratio = 0.0
 
     def update(self, x, h, n, dt):
         """Deposit the field of n particles, update the spike state by dt, refresh k and origin."""
@@ -353,6 +357,7 @@ class SpikeGrid:
         # the largest smoothed height at surface/air nodes; interior nodes (stronger field nearer
         # the magnet) enter the trilinear height at the surface too: 25 % margin, at most the cap
         self.max_height = min(1.25 * st[9] * self.dxc[2], cap) if st[5] > 0.0 else 0.0
+        self.max_ratio = float(st[10])  # largest M / Mc at a fluid node
         if st[0] > 0.0:
             mean_ratio = st[1] / st[0]
             centroid = st[2:5] / st[0] * self.dxc

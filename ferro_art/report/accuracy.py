@@ -102,19 +102,33 @@ def small_scene_dict(scene, shrink):
     return d
 
 
-SPH_START = 0.75  # of the last keyframe's time: the magnet three quarters up its path
+SPH_START = 0.75  # of the strongest keyframe's time: the magnet three quarters up its path
 
 
-def last_keyframe(scene):
-    """Time of the last magnet keyframe (the magnet closest to the fluid in the default preset)."""
-    return max([0.0] + [k.t for m in (scene.magnets or ()) for k in (m.keyframes or ())])
+def strongest_keyframe(scene):
+    """Time of the magnet keyframe with the strongest applied field at the top centre of the pool
+    (the magnet at its closest; the earliest of equals), 0 without keyframes."""
+    import numpy as np
+
+    from ..engine.magnets import external_field
+    from ..scene.animation import magnet_states
+
+    times = sorted({k.t for m in (scene.magnets or ()) for k in (m.keyframes or ())})
+    if not times:
+        return 0.0
+    lo = np.min([b.min for b in scene.fluid], axis=0)
+    hi = np.max([b.max for b in scene.fluid], axis=0)
+    top = np.array([[0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), hi[2]]])
+    strength = [float(np.linalg.norm(external_field(magnet_states(scene.magnets, t), top))) for t in times]
+    best = max(strength)
+    return next(t for t, h in zip(times, strength) if h >= best * (1.0 - 1e-9))
 
 
 def start_time(scene):
     """Start of the SPH runs: the field is on, but not yet so strong that the Kelvin acceleration
-    limit (0.25 sqrt(h / a_max)) cuts every step below the preset's max_dt (at the last keyframe of
+    limit (0.25 sqrt(h / a_max)) cuts every step below the preset's max_dt (at the strongest keyframe of
     the default preset it gives ~1.4 ms < 2 ms and the time-step knob would do nothing)."""
-    return SPH_START * last_keyframe(scene)
+    return SPH_START * strongest_keyframe(scene)
 
 
 def _with_solver(d, **changes):
@@ -268,12 +282,12 @@ def _sph_row(knob, value, default, is_ref, r, c):
 # render measures
 # --------------------------------------------------------------------------------------
 def render_state(scene, arch, log):
-    """Particle positions and H of the full preset: its lattice, 3 steps with the magnet at its last
-    keyframe (t0) so that the field is on and spikes appear."""
+    """Particle positions and H of the full preset: its lattice, 3 steps with the magnet at its
+    strongest keyframe (t0) so that the field is on and spikes appear."""
     from ..engine.simulation import Simulation
 
     sim = Simulation(scene, arch=arch)
-    sim.time = last_keyframe(scene)
+    sim.time = strongest_keyframe(scene)
     for _ in range(3):
         sim.step()
     log(f"  render state: {sim.n} particles at t = {sim.time:.3f} s")
@@ -960,7 +974,7 @@ def run(args) -> int:
     sph_size = " x ".join(f"{v * 100:.3g}" for v in base["container"]["size"]) + " cm container"
     meta = dict(machine=f"{platform.machine()} {platform.system()}, Taichi {arch}, {os.cpu_count()} CPU cores",
                 shrink=cfg["shrink"], sph_size=sph_size, spacing=float(scene.particles.spacing),
-                sph_n=dt_rows[0]["n"], t0=t0, settle=cfg["settle"], settle_speed=snap["max_speed"], t_render=last_keyframe(scene), sim_time=cfg["sim_time"], render_n=rmeta["n"], width=rmeta["width"],
+                sph_n=dt_rows[0]["n"], t0=t0, settle=cfg["settle"], settle_speed=snap["max_speed"], t_render=strongest_keyframe(scene), sim_time=cfg["sim_time"], render_n=rmeta["n"], width=rmeta["width"],
                 height=rmeta["height"], spike_height=rmeta["spike_height"], frames=cfg["frames"],
                 columns=rmeta["columns"], dz=rmeta["dz"], tol_dt=float(scene.solver.max_dt),
                 every=int(scene.magnetization.every) if scene.magnetization is not None else 0,

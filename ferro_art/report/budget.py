@@ -43,7 +43,7 @@ import time
 from pathlib import Path
 
 from . import tables
-from .accuracy import density_error, interior_mask, last_keyframe, small_scene_dict
+from .accuracy import density_error, interior_mask, small_scene_dict, strongest_keyframe
 
 BUDGET_RMS = 2.0  # of 255: the picture budget
 BUDGET_DENSITY = 0.01  # interior density error
@@ -63,12 +63,12 @@ KNOBS = (
 )
 
 # The full study: a 2.5 x 2.5 cm cut of the preset's pool (~1500 particles), run from its lattice at
-# t = 0 with the preset's settings to 6.5 s (as `render` would: a lattice started later, in a strong
-# field, erupts); the clip is t = 6.5 .. 8.5 s (the spikes' onset at ~6.9 s, the last keyframe at 8 s:
-# the magnet rises, then holds), 30 fps, 320 x 180 (the camera moved with the cut: the same pixels per
-# mm as the full preset at 640 x 360).
+# t = 0 with the preset's settings to 4.5 s (as `render` would: a lattice started later, in a strong
+# field, erupts); the clip is t = 4.5 .. 6.5 s (the spikes' onset at ~4.8 s, the strongest keyframe
+# at 6 s: the magnet rises, then holds), 30 fps, 320 x 180 (the camera moved with the cut: the same
+# pixels per mm as the full preset at 640 x 360).
 FULL = dict(
-    shrink=0.5, t0=0.0, settle=6.5, clip=2.0, fps=None, size=(320, 180),
+    shrink=0.5, t0=0.0, settle=4.5, clip=2.0, fps=None, size=(320, 180),
     values={
         "solver.max_dt": ([4e-3, 2e-3, 1e-3, 5e-4], 2.5e-4),
         "solver.max_density_error": ([2e-2, 1e-2, 5e-3, 2e-3, 1e-3, 5e-4, 2e-4], 1e-5),
@@ -660,8 +660,8 @@ def write_markdown(path, cmd, preset_path, meta, cfg, rows, elapsed, machine):
          "field rises slowly, the mound forms; a lattice dropped into the strong field of later keyframes erupts "
          f"instead; max speed at the end {meta['settle_speed']:.3f} m/s), and every clip starts from that state "
          f"at t = {meta['t_start']:g} s: frame 0 (1/{meta['fps']:g} s later; spikes brought to their steady height, "
-         f"not compared), then {meta['frames']} frames at {meta['fps']:g} fps, {cfg['clip']:g} s, through the last "
-         f"keyframe (t = {last_keyframe_t(meta):g} s: the magnet rises to its closest, then holds), made as `render` "
+         f"not compared), then {meta['frames']} frames at {meta['fps']:g} fps, {cfg['clip']:g} s, through the "
+         f"keyframe of the strongest field (t = {strongest_keyframe_t(meta):g} s: the magnet at its closest, then holding), made as `render` "
          f"makes them (Pipeline.frame). Frames {meta['width']} x {meta['height']}; the camera's target moved with the "
          f"cut and its offset from the target scaled by {cfg['shrink']:g} (position "
          f"{_vec(meta['camera_position'])}, target {_vec(meta['camera_target'])}): the pool fills the frame as in the "
@@ -680,8 +680,8 @@ def write_markdown(path, cmd, preset_path, meta, cfg, rows, elapsed, machine):
     Path(path).write_text("\n".join(L) + "\n")
 
 
-def last_keyframe_t(meta):
-    return meta.get("last_keyframe", math.nan)
+def strongest_keyframe_t(meta):
+    return meta.get("strongest_keyframe", math.nan)
 
 
 def _vec(v):
@@ -733,7 +733,7 @@ def run_budget(args, cfg=None) -> int:
 
     log(f"error budget: {args.preset}, {'quick' if args.quick else 'full'}, arch {arch}")
     rows, meta = study(scene, cfg, arch, log)
-    meta["last_keyframe"] = last_keyframe(scene)
+    meta["strongest_keyframe"] = strongest_keyframe(scene)
     # full precision: the picks can be recomputed from the file (tests do)
     tables.write_csv(out / "budget.csv", rows, COLUMNS, digits=None)
     write_frames_csv(out / "budget_frames.csv", rows, meta["fps"], meta["t_start"])

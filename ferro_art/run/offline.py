@@ -64,8 +64,26 @@ def write_npz(path: Path, sim) -> None:
     tmp.replace(path)
 
 
+def contact_sheet(frames, times, columns=4, width=320):
+    """One PNG-ready image of the frames (H, W, 3 uint8), ``columns`` across, each scaled to ``width``
+    pixels and labelled with its time."""
+    import cv2
+
+    tiles = []
+    for img, t in zip(frames, times):
+        h = int(round(img.shape[0] * width / img.shape[1]))
+        tile = cv2.resize(img, (width, h), interpolation=cv2.INTER_AREA)
+        cv2.putText(tile, f"{t:5.1f} s", (6, h - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        tiles.append(tile)
+    while len(tiles) % columns:
+        tiles.append(np.zeros_like(tiles[0]))
+    rows = [np.concatenate(tiles[i:i + columns], axis=1) for i in range(0, len(tiles), columns)]
+    return np.concatenate(rows, axis=0)
+
+
 def render_to_video(scene, out: str, frames: int, fps: float, width=None, height=None, arch="auto",
-                    export=None, progress=True, on_frame=None, still=None, health=None, strict=False) -> int:
+                    export=None, progress=True, on_frame=None, still=None, health=None, strict=False,
+                    still_at=None, still_size=None, sheet=None, sheet_frames=12) -> int:
     """Render ``frames`` frames (frame k at t = k / fps) to an MP4/TS/MKV file or a PNG folder.
 
     Deterministic: same preset + seed + arch -> the same frames. Frame k uses the audio envelope
@@ -74,7 +92,11 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
     written so far. ``export``: None, "ply" (particles) per frame next to the video.
     ``health``: the HealthMonitor to report to (None: a new one; False: none), checked once per
     frame (speed and magnetization after every step too, through the Pipeline's ``step_hooks``); ``strict``: a warning stops
-    the render (HealthError) before the frame is written. Returns the frames written.
+    the render (HealthError) before the frame is written. ``still``: a PNG of the frame at
+    ``still_at`` seconds (None: the last frame), rendered again at ``still_size`` (W, H) when given
+    (the same state, its own renderer); ``sheet``: a contact-sheet PNG of ``sheet_frames`` frames
+    evenly over the clip (written with whatever frames there are if the render is interrupted).
+    Returns the frames written.
     """
     from ..controls import resolve_overrides
     from .pipeline import Pipeline
@@ -112,6 +134,10 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
         pipe.step_hooks.append(lambda sim: _stop_if_strict(mon.observe_step(sim), strict))
     written = 0
     img = None
+    still_k = frames - 1 if still_at is None else min(frames - 1, max(0, int(round(still_at * fps))))
+    still_img = None
+    sheet_ks = set(np.linspace(0, frames - 1, min(sheet_frames, frames)).round().astype(int).tolist()) if sheet else set()
+    sheet_imgs = []
     try:
         for k in range(frames):
             overrides = {}
@@ -133,6 +159,10 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
                 surf = pipe.renderer.surface
                 write_obj(exp_dir / f"surface_{k:05d}.obj", *surface_nets(surf.phi.to_numpy(), surf.dx))
             written += 1
+            if still is not None and k == still_k:
+                still_img = img if still_size is None else _render_still(pipe, still_size)
+            if k in sheet_ks:
+                sheet_imgs.append((img.copy(), pipe.sim.time))
             if on_frame is not None:
                 on_frame(k, img, pipe)
             if bar:
@@ -144,14 +174,33 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
             sink.close()
         if bar:
             bar.close()
-        if still is not None and img is not None:
+        if still is not None and (still_img is not None or img is not None):
             import imageio.v3 as iio
 
             Path(still).parent.mkdir(parents=True, exist_ok=True)
-            iio.imwrite(still, img)  # the last frame rendered
+            iio.imwrite(still, still_img if still_img is not None else img)  # interrupted early: the last frame
+        if sheet and sheet_imgs:
+            import imageio.v3 as iio
+
+            Path(sheet).parent.mkdir(parents=True, exist_ok=True)
+            iio.imwrite(sheet, contact_sheet([a for a, _ in sheet_imgs], [t for _, t in sheet_imgs]))
         if written < frames:
             print(f"render: {written} frames written to {out}", file=sys.stderr, flush=True)
     return written
+
+
+def _render_still(pipe, size):
+    """The pipeline's current state rendered at ``size`` (W, H) by a renderer of its own (the spikes
+    at their steady height for the present field)."""
+    from ..render.renderer import Renderer
+    from .pipeline import render_settings
+
+    sim = pipe.sim
+    cfg = render_settings(pipe.scene, size[0], size[1])
+    r = Renderer(cfg, pipe.scene.container.size, sim.p.cap, pipe.renderer.spike_model,
+                 particle_spacing=pipe.scene.particles.spacing, aa=True)
+    h = sim.magnetic_field() if sim.magnetics is not None else None
+    return r.render_numpy(sim.positions(), h, dt=10.0)
 
 
 def simulate_to_frames(scene, out: Path, seconds: float, fps: float, arch: str = "auto", fmt: str = "npz", progress=True,

@@ -7,13 +7,13 @@ field H at the particles. Run from the repository root: python tests/data/make_d
 import numpy as np
 
 from ferro_art.engine.simulation import Simulation
-from ferro_art.report.accuracy import last_keyframe
+from ferro_art.report.accuracy import strongest_keyframe
 from ferro_art.scene import load_preset
 
 if __name__ == "__main__":
     scene = load_preset("presets/default.toml")
     sim = Simulation(scene, arch="cpu")
-    sim.time = t0 = last_keyframe(scene)
+    sim.time = t0 = strongest_keyframe(scene)
     while sim.time < t0 + 1.0:
         sim.step()
     np.savez_compressed("tests/data/default_t9.npz", x=sim.positions().astype(np.float32),

@@ -1,4 +1,5 @@
-"""Kelvin force on the magnetised fluid (the paper's eq. 10-12, with the sign fixed).
+"""Kelvin force on the magnetised fluid (the paper's eq. 10-12, with the sign fixed), and the
+magnetic normal traction at the free surface.
 
 For a linear fluid (M = chi H) with curl-free H the Kelvin force density is
     f = mu0 (M . grad) H = grad(phi),  phi = mu0 chi |H|^2 / 2,
@@ -12,6 +13,25 @@ leave a spurious force normal to the surface proportional to phi itself, the sur
 dipole SPH (Shao, Huang, Michels 2022; docs/physics.md §6.3); tests/test_kelvin_force.py measures the
 symmetric variant against the difference form. Near the magnet the field is steep; the acceleration
 is capped at `kelvin_force_max` g so one step can not fling particles through the wall.
+
+Normal traction. With the Kelvin body force the stress balance at a free surface against air is
+``p* + mu0 M_n^2 / 2 = p0`` (Rosensweig, Ferrohydrodynamics, the ferrohydrodynamic Bernoulli equation
+with the magnetic normal traction; M_n the normal component of M just inside): the field's jump across
+the surface pulls the surface outwards. SPH's free surface has p = 0 and no such pull, and the
+difference-form body force does not make it (the jump lies outside the fluid's particles): without it
+the mound over a magnet follows mu0 chi H^2 / 2 alone, half the balance at chi = 1 in a normal field
+(tests/test_mound.py measures both). It enters as a gauge: with p' = p* + psi, psi any smooth
+field in the fluid equal to mu0 M_n^2 / 2 on the free surface, the surface condition becomes p' = 0
+(what SPH imposes) and the body force grad(phi + psi); the flow is the same, only the pressure is
+shifted, and p' stays >= 0 (SPH has no tension). ferro-art takes psi = mu0 (M . u)^2 / 2 with u the
+scene's up (against gravity): exact where the free surface is level; on a tilted surface it puts
+(M . u)^2 for (M . n)^2 (tests/test_mound.py: on its rim's 17 degree flank, where M lies nearly along
+the surface, 0.4 Pa for 7.4 Pa, 0.5 mm or 6 % of the 8 mm mound). A vertical free surface in a vertical
+field would get a traction it should not have; the scenes here (a pool over a magnet) have none.
+With the traction a level surface under a normal field is unstable above the Rosensweig onset Mc
+(docs/physics.md §7), as it should be: the SPH then grows its own surface waves there (presets/stress/
+chi_10.toml, M = 1.6 Mc at chi = 10: the pool no longer rests, 0.44 m/s after 60 steps). So it is
+off unless asked for (MagneticsStage.normal_traction; tests/test_mound.py turns it on).
 """
 import taichi as ti
 
@@ -20,15 +40,24 @@ from .kernels import cubic_grad
 MU0 = 4e-7 * 3.141592653589793
 
 
+@ti.func
+def _potential(h, chi, traction, up):
+    """phi + traction psi at one particle: mu0 chi |H|^2 / 2 + traction mu0 (chi H . up)^2 / 2
+    (traction 0 adds exactly 0: the Kelvin force alone, bit for bit as before the traction)."""
+    mu = chi * h.dot(up)
+    return 0.5 * MU0 * chi * h.norm_sqr() + traction * (0.5 * MU0 * mu * mu)
+
+
 @ti.kernel
-def add_kelvin_force(p: ti.template(), H: ti.template(), chi: ti.f32, a_max: ti.f32, symmetric: ti.i32):
+def _kelvin_force(p: ti.template(), H: ti.template(), chi: ti.f32, a_max: ti.f32, symmetric: ti.i32,
+                  traction: ti.f32, up: ti.types.vector(3, ti.f32)):
     for i in range(p.nf[None]):
-        phi_i = 0.5 * MU0 * chi * H[i].norm_sqr()
+        phi_i = _potential(H[i], chi, traction, up)
         g = ti.Vector([0.0, 0.0, 0.0])
         for k in range(p.grid.nb_count[i]):
             j = p.grid.nb[i, k]
             if j < p.cap:
-                phi_j = 0.5 * MU0 * chi * H[j].norm_sqr()
+                phi_j = _potential(H[j], chi, traction, up)
                 w = p.vol[j] / p.rho[j] * cubic_grad(p.x[i] - p.x[j], p.h)
                 if symmetric:
                     g += (phi_i + phi_j) * w  # symmetric variant of eq. 12's sum: spurious normal force at the surface
@@ -39,3 +68,12 @@ def add_kelvin_force(p: ti.template(), H: ti.template(), chi: ti.f32, a_max: ti.
         if n > a_max:
             acc *= a_max / n
         p.a[i] += acc
+
+
+def add_kelvin_force(p, H, chi, a_max, symmetric=0, traction=0.0, up=(0.0, 0.0, 1.0)):
+    """Add the Kelvin acceleration (capped at ``a_max`` m/s^2) to p.a.
+
+    ``traction`` 1: with the free surface's normal traction as the gauge term mu0 (M . up)^2 / 2;
+    0: the Kelvin body force alone. ``up``: unit vector against gravity.
+    """
+    _kelvin_force(p, H, float(chi), float(a_max), int(symmetric), float(traction), ti.Vector([float(c) for c in up]))

@@ -1,4 +1,5 @@
-"""The magnetics stage of a step: external field -> all-pairs magnetization -> Kelvin force.
+"""The magnetics stage of a step: external field -> all-pairs magnetization -> Kelvin force
+(optionally with the free surface's magnetic normal traction, kelvin_force.py).
 
 Built by Simulation only when the scene has magnets (so a scene without them compiles and runs
 none of this). Re-solves the magnetization every `magnetization.every` steps, warm-started
@@ -41,6 +42,10 @@ class MagneticsStage:
     def __init__(self, sim):
         s = sim.scene
         self.sim = sim
+        # the free surface's magnetic normal traction (kelvin_force.py): the mound over a magnet follows
+        # the full ferrohydrodynamic Bernoulli balance with it (tests/test_mound.py), half of it at chi = 1
+        # without; with it the surface turns Rosensweig-unstable above Mc. Off unless set (no preset key yet)
+        self.normal_traction = False
         self.magnets = MagnetSet(max(1, len(s.magnets)))
         cap = sim.p.cap  # sized for the capacity: a scene with fewer particles reuses them
         self.h_ext = ti.Vector.field(3, ti.f32, cap)
@@ -56,6 +61,11 @@ class MagneticsStage:
         self.cfg = s.magnetization
         self.chi = float(s.material.susceptibility)
         self.a_max = float(self.cfg.kelvin_force_max) * 9.81
+        # the free surface's magnetic normal traction mu0 M_n^2 / 2, as the gauge term of kelvin_force.py
+        # with the normal taken as "up" (against gravity; +z without gravity)
+        g = [float(c) for c in s.solver.gravity]
+        gn = sum(c * c for c in g) ** 0.5
+        self.up = tuple(-c / gn for c in g) if gn > 0 else (0.0, 0.0, 1.0)
 
     def reset(self):
         """Forget the last solution (warm start) and the counters, as at t = 0."""
@@ -124,7 +134,7 @@ class MagneticsStage:
             prof = bool(getattr(self.sim, "profile", False))
             if prof:
                 t = self._now()
-            add_kelvin_force(self.sim.p, self.solver.H, self.chi, self.a_max, 0)
+            add_kelvin_force(self.sim.p, self.solver.H, self.chi, self.a_max, 0, float(self.normal_traction), self.up)
             if prof:
                 self._lap("kelvin", t)
         self.steps += 1

@@ -11,6 +11,7 @@ The engine does no I/O. Magnetics (external field, all-pairs magnetization, Kelv
 imported and compiled only when the scene has magnets.
 """
 
+import math
 import time as _time
 from dataclasses import dataclass
 
@@ -50,6 +51,9 @@ def fluid_positions(scene) -> np.ndarray:
     size = np.asarray(scene.container.size)
     return np.clip(x, 0.25 * dx, size - 0.25 * dx).astype(np.float32)
 
+
+
+STEP_SHARE = 0.8  # step_toward: what is left in a frame goes in pieces of <= this share of the free step
 
 @dataclass
 class StepStats:
@@ -166,6 +170,7 @@ class Simulation:
         self.time = 0.0
         self.steps = 0
         self.dt = self.scene.solver.max_dt * 0.1
+        self.dt_free = self.scene.solver.max_dt
         self.stats = StepStats()
         self.stage_stats: dict = {}  # each force stage's own stats of the last step, by name
         self.clamped_worst = 0  # most particles the container clamp caught in one step since the reset
@@ -239,6 +244,7 @@ class Simulation:
             raise SimulationError(f"t = {self.time:.5f} s, step {self.steps}: {int(bad)} particles have NaN/Inf state; stopping")
         vmax, amax = float(vmax), float(amax)  # Python floats: dt and time stay float64, never float32
         dt, st.dt_limit = choose_dt(s.solver, s.material, self.h, self.p.spacing, vmax, amax, self.pressure.dt_limits(self.h, vmax))
+        self.dt_free = dt  # the step the limits allow, before a frame's end shortens it (step_toward)
         if max_dt is not None and max_dt < dt:
             dt, st.dt_limit = max_dt, "frame"
         if dt < s.solver.min_dt and st.dt_limit != "frame":
@@ -263,13 +269,28 @@ class Simulation:
             st.magnetization_converged = bool(mag.get("converged", True))
 
     def advance(self, seconds: float) -> int:
-        """Step until ``seconds`` more of simulated time have passed (the last step is shortened)."""
+        """Step until ``seconds`` more of simulated time have passed.
+
+        What is left is spread evenly over the steps it still needs at the last step's size, so no
+        step is a sliver: a step cut to a tiny remainder hands the pressure solve's warm start (a
+        stiffness per unit of dt^2) to the next full step as a huge correction (measured: a
+        0.013 ms step before a 1 ms one took the kinetic energy of a resting pool 100-fold up).
+        """
         end = self.time + seconds
         n = 0
         while self.time < end - 1e-12:
-            self.step(max_dt=end - self.time)
+            self.step_toward(end)
             n += 1
         return n
+
+    def step_toward(self, end: float):
+        """One step towards time ``end``, no longer than what is left spread evenly over the steps
+        it needs at the last step's size (see :meth:`advance`). Returns the step's stats."""
+        left = end - self.time
+        # pieces of at most 0.8 of the last free step: the limits may shrink the next step by up to
+        # a fifth and it still takes its whole piece (a step cut short by them leaves a sliver)
+        pieces = max(1, math.ceil(left / (STEP_SHARE * max(self.dt_free, 1e-12)) - 1e-6))
+        return self.step(max_dt=left / pieces)
 
     # ---- read-outs (numpy) ----------------------------------------------------------------
     def positions(self) -> np.ndarray:

@@ -9,4 +9,5 @@ KINDS = {
     "magnetization": "ferro_art.report.magnetization",
     "stability": "ferro_art.report.stability",
     "accuracy": "ferro_art.report.accuracy",
+    "look": "ferro_art.report.look",
 }

@@ -118,7 +118,7 @@ class Pipeline:
         t0 = time.perf_counter()
         steps = 0
         while sim.time < target - 1e-12:
-            sim.step(max_dt=target - sim.time)
+            sim.step_toward(target)  # no sliver steps (Simulation.advance)
             for hook in self.step_hooks:  # offline: the health monitor after every step
                 hook(sim)
             steps += 1

@@ -53,7 +53,7 @@ def fluid_positions(scene) -> np.ndarray:
 
 
 
-STEP_SHARE = 0.8  # step_toward: what is left in a frame goes in pieces of <= this share of the free step
+STEP_SHARE = 0.8  # step_toward: a frame's last piece above this share of the free step goes in two halves
 
 @dataclass
 class StepStats:
@@ -287,9 +287,13 @@ class Simulation:
         """One step towards time ``end``, no longer than what is left spread evenly over the steps
         it needs at the last step's size (see :meth:`advance`). Returns the step's stats."""
         left = end - self.time
-        # pieces of at most 0.8 of the last free step: the limits may shrink the next step by up to
-        # a fifth and it still takes its whole piece (a step cut short by them leaves a sliver)
-        pieces = max(1, math.ceil(left / (STEP_SHARE * max(self.dt_free, 1e-12)) - 1e-6))
+        free = max(self.dt_free, 1e-12)
+        pieces = max(1, math.ceil(left / free - 1e-6))
+        if pieces == 1 and STEP_SHARE * free < left < free * (1.0 - 1e-6):
+            # the last piece is nearly (not exactly) a whole free step: the limits may shrink this
+            # step a little and leave a sliver, so it goes in two halves (a whole free step, as
+            # with a fixed step, is taken whole)
+            pieces = 2
         return self.step(max_dt=left / pieces)
 
     # ---- read-outs (numpy) ----------------------------------------------------------------

@@ -19,7 +19,6 @@ FrameParams = ti.types.struct(
     origin=vec3,  # a lattice point (m)
     ndir=vec3,  # mean spike direction
     e1=vec3, e2=vec3,  # planform axes, normal to ndir
-    lean=ti.f32,  # fraction of the local field's deviation from ndir that spikes follow
     mean_hex=ti.f32, mean_sq=ti.f32,  # <S> of each planform (zero-mean displacement)
     pattern=ti.i32,  # 0 auto, 1 hexagonal, 2 square
     square_above=ti.f32, square_band=ti.f32,

@@ -25,6 +25,7 @@ from .params import FrameParams
 from .spike_field import SpikeField
 from .surface import BLOCK, ISO
 
+REFINE = 3  # root refinement evaluations per hit (Illinois; 6 bisections before: same error)
 AA_SAMPLES = 2  # extra samples at high-contrast pixels (4: the full rotated grid; 2: half the cost)
 
 
@@ -111,6 +112,9 @@ class RayMarcher:
         mode = 0  # 0: search, 1: bisection between ta (outside) and tb (inside)
         ta = 0.0
         tb = 0.0
+        fa = 0.0  # F at t_prev (0: not sampled there, e.g. the face of a skipped block)
+        fb = 0.0
+        side = 0
         nbis = 0
         slope = 1.0
         at_exit = 0
@@ -134,6 +138,7 @@ class RayMarcher:
                     if empty:
                         t = ti.max(t, te)
                         t_prev = t
+                        fa = 0.0
                         first = 0
                     ax = 0
                     if tmax[1] < tmax[ax]:
@@ -152,7 +157,11 @@ class RayMarcher:
                 amax = self.surf.block_amp[b]  # no spike reaching this block is taller
                 slope = 1.0 + amax * self.prm[None].slope
             else:
+                # Illinois regula falsi (bisection where F at ta is unknown): 3 evaluations
+                # reach what 6 bisections did (step / 64) on these smooth brackets
                 tq = 0.5 * (ta + tb)
+                if fa < 0.0:
+                    tq = tb - fb * (tb - ta) / (fb - fa)
             f = 0.0
             if mode == 0 and slope == 1.0:
                 f = self.phi_at(o + tq * d) - ISO  # no spikes reach this block: F = phi - 1/2
@@ -166,9 +175,11 @@ class RayMarcher:
                     mode = 1
                     ta = t_prev
                     tb = t
+                    fb = f
                 else:
                     first = 0
                     t_prev = t
+                    fa = f
                     # slope bound of F: spikes reaching this block are <= amax tall and their
                     # flanks rise at most amax k max|grad S| (FrameParams.slope = 1.2 k max|grad S|)
                     # (where spikes are, the smallest step is a fixed fraction of the wavelength)
@@ -177,11 +188,21 @@ class RayMarcher:
             else:
                 if f >= 0.0:
                     tb = tq
+                    fb = f
+                    if side == 1:
+                        fa *= 0.5
+                    side = 1
                 else:
                     ta = tq
+                    fa = f
+                    if side == -1:
+                        fb *= 0.5
+                    side = -1
                 nbis += 1
-                if nbis == 6:  # bisection error: step / 64
+                if nbis == REFINE or tb - ta < 1e-7:
                     hit = tb
+                    if fa < 0.0:
+                        hit = tb - fb * (tb - ta) / (fb - fa)  # the root of the last bracket's chord
                     break
         return hit
 

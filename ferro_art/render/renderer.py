@@ -149,7 +149,7 @@ class Renderer:
             edge=0.7 * 2.0 * cam.tan_half() / self.height,  # ~0.7 px half-width
             spikes=1 if spiking else 0, k=float(sg.k),
             origin=v3(sg.origin if sg.origin is not None else (0.0, 0.0, 0.0)),
-            ndir=v3(sg.mean_dir), e1=v3(e1), e2=v3(e2), lean=float(m.lean),
+            ndir=v3(sg.mean_dir), e1=v3(e1), e2=v3(e2),
             mean_hex=sp.profile_mean("hexagonal", m.sharpness), mean_sq=sp.profile_mean("square", m.sharpness),
             pattern=self._pattern(m), square_above=float(m.square_above), square_band=float(m.square_band),
         )

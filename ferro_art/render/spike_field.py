@@ -60,13 +60,10 @@ class SpikeField:
             hd = self.coarse_lerp(self.sg.height_dir, i, f)
             a = hd[0]
             if a > 1e-7:
+                # the node directions already lean (SpikeGrid._lean); their trilinear mean is
+                # normalised (neighbour nodes can differ by tens of degrees near the surface)
                 d = ti.Vector([hd[1], hd[2], hd[3]]).normalized(1e-12)
                 rel = p - prm.origin
-                n = prm.ndir
-                # only `lean` of the local deviation from n is followed: the full deviation of a
-                # small magnet's diverging field (50 deg at the rim) shears the outer cones into
-                # fins (spikes.LEAN)
-                d = (n + prm.lean * (d - n)).normalized(1e-12)
                 # pattern coordinates: p projected along n (e1, e2 are normal to n), so the tips
                 # stand on one regular lattice however high the surface (the mound) and however
                 # far the field leans; a spike displaced along the leaning d is then a cone

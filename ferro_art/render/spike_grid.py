@@ -312,6 +312,17 @@ class SpikeGrid:
             if self.valid[I] >= 2:  # what the march samples near the surface
                 ti.atomic_max(self.stats[9], ti.cast(hh / self.dxc_v[2] * 4096.0 + 1.0, ti.i64))
 
+    @ti.kernel
+    def _lean(self, n: ti.math.vec3, lean: ti.f32):
+        # the direction spikes are displaced along, per node: only `lean` of the local field's
+        # deviation from the mean direction n (spikes.lean_direction), unit. Done once per node
+        # here instead of per march sample (which then normalises the trilinear mean only)
+        for I in ti.grouped(self.height_dir):
+            hd = self.height_dir[I]
+            d = ti.Vector([hd[1], hd[2], hd[3]]).normalized(1e-12)
+            e = (n + lean * (d - n)).normalized(1e-12)
+            self.height_dir[I] = ti.Vector([hd[0], e[0], e[1], e[2]])
+
     def reset(self):
         """Forget the spike state (all off, flat)."""
         self.on.fill(0)
@@ -378,4 +389,5 @@ class SpikeGrid:
         else:
             self.origin = None
             self.k = 2.0 * math.pi / self.lambda_c
+        self._lean(ti.math.vec3(*(float(c) for c in self.mean_dir)), float(self.model.lean))
         return self.max_height

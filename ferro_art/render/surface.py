@@ -462,16 +462,6 @@ class SurfaceGrid:
             dst[b] = o
 
     @ti.kernel
-    def _mark_spiky(self, height: ti.template()):
-        # occupied blocks with a spike height at any corner (coarse nodes = block corners)
-        for b in ti.grouped(self.occ):
-            m = 0.0
-            for c in ti.static(ti.ndrange(2, 2, 2)):
-                m = ti.max(m, height[b + ti.Vector(c)])
-            self.occ_tmp[b] = 1 if (self.occ[b] == 1 and m > 0.0) else 0
-            self.block_amp[b] = m
-
-    @ti.kernel
     def _or_occ(self):
         for b in ti.grouped(self.occ):
             self.occ[b] = ti.max(self.occ[b], self.occ_tmp2[b])
@@ -530,44 +520,80 @@ class SurfaceGrid:
         self._prev = self.region
 
     def dilate_blocks(self, reach_m: float, height=None, direction=None, up_fraction=1.0, down_fraction=1.0, spread=0.5):
-        """Also mark blocks that spikes from an occupied, spiked block can reach.
+        """Also mark blocks that spikes can reach, and bound the spike height in each block.
 
-        The displaced surface F(p) = phi(p - h d) lies within h of the undisplaced one, along d:
-        up to up_fraction * reach_m forwards and down_fraction * reach_m backwards (the
-        zero-mean profile rises 1 - <S>, sinks <S>). direction: the mean spike direction n
-        (None: isotropic); each axis a is dilated by reach (|n_a| + spread), spread covering the
-        local lean. height: the coarse spike height (nodes at block corners); None: dilate all
-        occupied blocks. block_amp gets the largest spike height reaching each block.
+        The displaced surface F(p) = phi(p - h(p) d) lies within h(p) of the undisplaced one,
+        along d: up to up_fraction * h forwards and down_fraction * h backwards (the zero-mean
+        profile rises 1 - <S>, sinks <S>). h is read at the sample p itself, so a block b can
+        hold surface only if a fluid block lies within the reach of b's own largest corner
+        height (coarse nodes = block corners; trilinear h inside b never exceeds them).
+        direction: the mean spike direction n (None: isotropic); each axis a reaches
+        h (|n_a| + spread), spread covering the local lean. height: the coarse spike height;
+        None: every occupied block dilated by reach_m. block_amp gets each block's height bound.
+        (A block's own height, not the tallest spike anywhere: small spikes at the rim of the
+        spiked region reach a block or two, not the 4 of the centre's, which halves the
+        sampled band around a default pool.)
         """
         if reach_m <= 0:
             self.block_amp.fill(0.0)
             return
+        n = np.ones(3) if direction is None else np.abs(np.asarray(direction, float))
+        bs = BLOCK * self.dx
+        per_m = [min(n[a] + spread, 1.0) / bs[a] for a in range(3)]  # blocks per metre of height
+        sgn = [1] * 3 if direction is None else [1 if np.asarray(direction)[a] >= 0 else -1 for a in range(3)]
+        lateral = [1 if (direction is None or n[a] + spread < 1.0) else 0 for a in range(3)]
         if height is None:
             self._copy(self.occ, self.occ_tmp)
             self.block_amp.fill(reach_m)
-        else:
-            self._mark_spiky(height)
-        n = np.ones(3) if direction is None else np.abs(np.asarray(direction, float))
-        bs = BLOCK * self.dx
-        rr = []
-        for a in range(3):
-            ext = reach_m * min(n[a] + spread, 1.0) / bs[a]
-            fwd = int(math.ceil(ext * up_fraction))
-            bwd = int(math.ceil(ext * down_fraction))
-            if direction is not None and np.asarray(direction)[a] < 0:
-                fwd, bwd = bwd, fwd
-            if direction is None or n[a] + spread < 1.0:  # lateral: lean either way
-                fwd = bwd = max(fwd, bwd)
-            rr.append((bwd, fwd))
-        self._dilate(self.occ_tmp, self.occ_tmp2, 0, *rr[0])
-        self._dilate(self.occ_tmp2, self.occ_tmp, 1, *rr[1])
-        self._dilate(self.occ_tmp, self.occ_tmp2, 2, *rr[2])
-        self._or_occ()
-        if height is not None:
-            self._dilate(self.block_amp, self.amp_tmp, 0, *rr[0])
-            self._dilate(self.amp_tmp, self.block_amp, 1, *rr[1])
-            self._dilate(self.block_amp, self.amp_tmp, 2, *rr[2])
-            self._copy(self.amp_tmp, self.block_amp)
+            rr = []
+            for a in range(3):
+                f = int(math.ceil(reach_m * per_m[a] * up_fraction))
+                k = int(math.ceil(reach_m * per_m[a] * down_fraction))
+                if sgn[a] < 0:
+                    f, k = k, f
+                if lateral[a]:
+                    f = k = max(f, k)
+                rr.append((k, f))
+            self._dilate(self.occ_tmp, self.occ_tmp2, 0, *rr[0])
+            self._dilate(self.occ_tmp2, self.occ_tmp, 1, *rr[1])
+            self._dilate(self.occ_tmp, self.occ_tmp2, 2, *rr[2])
+            self._or_occ()
+            return
+        self._reach(height, ti.math.vec3(*per_m), float(up_fraction), float(down_fraction),
+                    ti.math.ivec3(*sgn), ti.math.ivec3(*lateral))
+        self._copy(self.occ_tmp, self.occ)
+
+    @ti.kernel
+    def _reach(self, height: ti.template(), per_m: ti.math.vec3, up: ti.f32, down: ti.f32,
+               sgn: ti.math.ivec3, lateral: ti.math.ivec3):
+        # gather: block b may hold surface if a fluid block s lies in its own spikes' reach,
+        # s in [b - f, b + k] per axis (f: the rise along +axis when n_a >= 0, k: the sink)
+        for b in ti.grouped(self.occ):
+            a = 0.0
+            for c in ti.static(ti.ndrange(2, 2, 2)):
+                a = ti.max(a, height[b + ti.Vector(c)])
+            hit = self.occ[b]
+            if hit == 0 and a > 0.0:
+                lo = b
+                hi = b
+                for ax in ti.static(range(3)):
+                    f = ti.cast(ti.ceil(a * per_m[ax] * up), ti.i32)
+                    k = ti.cast(ti.ceil(a * per_m[ax] * down), ti.i32)
+                    if sgn[ax] < 0:
+                        tmp = f
+                        f = k
+                        k = tmp
+                    if lateral[ax] == 1:
+                        f = ti.max(f, k)
+                        k = f
+                    lo[ax] = ti.max(b[ax] - f, 0)
+                    hi[ax] = ti.min(b[ax] + k, self.block_shape[ax] - 1)
+                for i in range(lo[0], hi[0] + 1):
+                    for j in range(lo[1], hi[1] + 1):
+                        for l in range(lo[2], hi[2] + 1):
+                            hit = ti.max(hit, self.occ[i, j, l])
+            self.occ_tmp[b] = hit
+            self.block_amp[b] = a if hit == 1 else 0.0
 
     @ti.kernel
     def _copy(self, src: ti.template(), dst: ti.template()):

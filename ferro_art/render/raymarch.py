@@ -25,6 +25,8 @@ from .params import FrameParams
 from .spike_field import SpikeField
 from .surface import BLOCK, ISO
 
+SIMILAR = 0.01  # display-luma spread of the traced neighbours below which a pixel is interpolated
+DEPTH_SIMILAR = 0.01  # relative spread of their fluid distances, likewise
 REFINE = 3  # root refinement evaluations per hit (Illinois; 6 bisections before: same error)
 AA_SAMPLES = 2  # extra samples at high-contrast pixels (4: the full rotated grid; 2: half the cost)
 
@@ -44,6 +46,9 @@ class RayMarcher:
         self.out = ti.field(ti.u8, shape=(self.height, self.width, 3))
         self.size_v = ti.Vector(list(np.asarray(surface.size, np.float32)))
         self.n_aa = ti.field(ti.i32, shape=())
+        self.tone_lut = ti.field(ti.f32, shape=studio.TONE_LUT + 1)  # studio.tone_table
+        self.tone_lut.from_numpy(studio.tone_table())
+        self.n_traced = ti.field(ti.i32, shape=())  # pixels the sparse pass traced, not interpolated
 
     # ------------------------------------------------------------------ sampling
     @ti.func
@@ -79,8 +84,9 @@ class RayMarcher:
         return t0, t1
 
     @ti.func
-    def march(self, o, d, t0, t1):
-        """First t in [t0, t1] with F >= 0 (-1 if none).
+    def march(self, o, d, t0, t1, late):
+        """First t in [t0, t1] with F >= 0 (-1 if none; late == 1, a start inside the box: -2
+        where the first sample is already inside the fluid, so the caller starts again).
 
         Blocks are walked with a 3-D DDA (Amanatides & Woo): empty ones cost a compare and an
         add. In occupied blocks the step is bounded by the fluid fraction's Lipschitz bound
@@ -170,7 +176,8 @@ class RayMarcher:
             if mode == 0:
                 if f >= 0.0:
                     if first == 1:
-                        hit = t  # ray enters the box inside the fluid (fluid against the glass)
+                        # ray enters the box inside the fluid (fluid against the glass)
+                        hit = -2.0 if late == 1 else t
                         break
                     mode = 1
                     ta = t_prev
@@ -252,8 +259,9 @@ class RayMarcher:
         return n, dmin
 
     @ti.func
-    def trace(self, o, d):
-        """(colour, distance to the fluid or -1)."""
+    def trace(self, o, d, t_from):
+        """(colour, distance to the fluid or -1); the march starts at t_from where that is inside
+        the box (a bound from neighbouring rays; started again at the box if it lands inside)."""
         key = self.prm[None].key
         zero = ti.Vector([0.0, 0.0, 0.0])
         c = studio.backdrop(d)
@@ -264,7 +272,12 @@ class RayMarcher:
         hit = -1.0
         if t1 > ti.max(t0, 0.0):
             t0 = ti.max(t0, 0.0)
-            hit = self.march(o, d, t0, t1)
+            ts = ti.max(t0, ti.min(t_from, t1))
+            for _ in range(2):  # a loop, not a second call: march() is inlined once
+                hit = self.march(o, d, ts, t1, 1 if ts > t0 else 0)
+                if hit > -1.5:
+                    break
+                ts = t0
             if hit >= 0.0:
                 p = o + hit * d
                 n = self.normal_at(p, 0.5 * self.surf.dx_v.min())
@@ -297,34 +310,144 @@ class RayMarcher:
         return cam.cam_pos, (cam.cam_fw + sx * cam.cam_rt + sy * cam.cam_up).normalized()
 
     # ------------------------------------------------------------------ kernels
+    @ti.func
+    def near_glass_edge(self, o, d):
+        # does the ray pass within ~2 px of a box edge (the bright lines glass() draws, about a
+        # pixel wide: thinner than the sparse pass's sample spacing)?
+        t0, t1 = self.box_hit(o, d, ti.Vector([0.0, 0.0, 0.0]), self.size_v)
+        near = 0
+        if t1 > ti.max(t0, 0.0):
+            for e in ti.static(range(2)):
+                t = ti.max(t0, 0.0) if e == 0 else t1
+                p = o + t * d
+                w = 3.0 * self.prm[None].edge * t
+                k = 0
+                for a in ti.static(range(3)):
+                    if ti.min(ti.abs(p[a]), ti.abs(p[a] - self.size_v[a])) < w:
+                        k += 1
+                if k >= 2:
+                    near = 1
+        return near
+
+    @ti.func
+    def shade_pixel(self, x, y, ox, oy, t_from):
+        o, d = self.camera_ray(x + 0.5 + ox, y + 0.5 + oy)
+        return self.trace(o, d, t_from)
+
+    @ti.func
+    def display_luma(self, c):
+        # display-space luma of a linear sample (what the edge and similarity tests compare)
+        return self.tone((0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2]) * self.prm[None].exposure)
+
+    @ti.func
+    def tone(self, x):
+        # studio.srgb_ti(studio.filmic_ti(x)) from the table (studio.tone_lookup is the twin)
+        f = ti.max(x, 0.0) / (1.0 + ti.max(x, 0.0)) * studio.TONE_LUT
+        i = ti.min(ti.cast(f, ti.i32), studio.TONE_LUT - 1)
+        w = f - i
+        return self.tone_lut[i] * (1.0 - w) + self.tone_lut[i + 1] * w
+
     @ti.kernel
-    def _shade(self, refine: ti.i32):
-        # refine 0: one sample at the pixel centre; 1: flagged pixels get AA_SAMPLES more on a
-        # rotated grid, averaged with the centre sample. One kernel so trace() is compiled once.
+    def _shade(self, mode: ti.i32, similar: ti.f32, depth_similar: ti.f32):
+        # mode 0: the pixel centres (all of them; sparse, similar >= 0: the even-even ones only);
+        # 1: flagged pixels get AA_SAMPLES more on a rotated grid, averaged with the centre;
+        # 2 (sparse): every other pixel is the mean of its traced neighbours (the two along the
+        # row or column, or the four diagonal ones) where those agree: all hit the fluid or all
+        # miss it, distances within depth_similar, display luma within similar, no glass edge
+        # near; elsewhere it is traced. One kernel so trace() is compiled once.
         for y, x in self.img:
-            nq = 1
-            if refine == 1:
+            even = x % 2 == 0 and y % 2 == 0
+            nq = 0
+            if mode == 0:
+                nq = 1 if (similar < 0.0 or even) else 0
+            elif mode == 1:
                 nq = AA_SAMPLES if self.flag[y, x] == 1 else 0
+            elif not even:
+                # neighbours along the row (y even), the column (x even) or the diagonals
+                nn = 2 if (x % 2 == 0 or y % 2 == 0) else 4
+                ok = 1
+                lo_l = 1e30
+                hi_l = -1e30
+                lo_t = 1e30
+                hi_t = -1e30
+                acc = ti.Vector([0.0, 0.0, 0.0])
+                tsum = 0.0
+                lsum = 0.0
+                for q in range(nn):
+                    yy = y
+                    xx = x
+                    if nn == 4:
+                        yy = y + (1 if q >= 2 else -1)
+                        xx = x + (1 if q % 2 == 1 else -1)
+                    elif y % 2 == 0:
+                        xx = x + (1 if q == 1 else -1)
+                    else:
+                        yy = y + (1 if q == 1 else -1)
+                    if yy < 0 or yy >= self.height or xx < 0 or xx >= self.width:
+                        ok = 0
+                    else:
+                        tq = self.depth[yy, xx]
+                        lq = self.luma[yy, xx]
+                        lo_l = ti.min(lo_l, lq)
+                        hi_l = ti.max(hi_l, lq)
+                        lo_t = ti.min(lo_t, tq)
+                        hi_t = ti.max(hi_t, tq)
+                        acc += self.img[yy, xx]
+                        tsum += tq
+                        lsum += lq
+                if ok == 1:
+                    if hi_l - lo_l > similar:
+                        ok = 0
+                    elif lo_t < 0.0 and hi_t >= 0.0:
+                        ok = 0  # the fluid's silhouette
+                    elif lo_t >= 0.0 and hi_t - lo_t > depth_similar * lo_t:
+                        ok = 0
+                if ok == 1:
+                    o, d = self.camera_ray(x + 0.5, y + 0.5)
+                    ok = 1 - self.near_glass_edge(o, d)
+                if ok == 1:
+                    c = acc / nn
+                    self.img[y, x] = c
+                    self.depth[y, x] = tsum / nn
+                    self.luma[y, x] = lsum / nn  # within `similar` of display_luma(c)
+                else:
+                    nq = 1
+                    ti.atomic_add(self.n_traced[None], 1)
+            t_from = 0.0
+            if mode == 1 and nq > 0:
+                # supersamples lie within the pixel: their march starts a few steps before the
+                # nearest fluid that this pixel's 3 x 3 neighbourhood of centre rays found (at
+                # the box where none did). A feature that no centre ray of the 9 sees can only
+                # be sub-pixel; the samples at spike silhouettes graze the band above the pool,
+                # and this saves two thirds of their samples.
+                tmin = 1e30
+                for q in range(9):
+                    yy = ti.min(ti.max(y + q // 3 - 1, 0), self.height - 1)
+                    xx = ti.min(ti.max(x + q % 3 - 1, 0), self.width - 1)
+                    tq = self.depth[yy, xx]
+                    if tq >= 0.0:
+                        tmin = ti.min(tmin, tq)
+                if tmin < 1e29:
+                    t_from = tmin - 2.0 * self.prm[None].step_spike
             c = ti.Vector([0.0, 0.0, 0.0])
+            t = -1.0
             for q in range(nq):
                 ox = 0.0
                 oy = 0.0
-                if refine == 1:
+                if mode == 1:
                     # 2 samples: the diagonal pair (+-1/4, -+1/4)... of the 4-sample rotated grid
                     ox = 0.375 if q == 0 else (-0.375 if q == 1 else (-0.125 if q == 2 else 0.125))
                     oy = 0.125 if q == 0 else (-0.125 if q == 1 else (0.375 if q == 2 else -0.375))
-                o, d = self.camera_ray(x + 0.5 + ox, y + 0.5 + oy)
-                cq, tq = self.trace(o, d)
+                cq, tq = self.shade_pixel(x, y, ox, oy, t_from)
                 c += cq
-                if refine == 0:
-                    self.depth[y, x] = tq
-            if refine == 0:
-                self.img[y, x] = c
-                # display-space luma of the toned sample (what the edge flags compare)
-                lum = (0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2]) * self.prm[None].exposure
-                self.luma[y, x] = studio.srgb_ti(studio.filmic_ti(lum))
-            elif nq > 0:
-                self.img[y, x] = (self.img[y, x] + c) / (1.0 + nq)
+                t = tq
+            if nq > 0:
+                if mode == 1:
+                    self.img[y, x] = (self.img[y, x] + c) / (1.0 + nq)
+                else:
+                    self.img[y, x] = c
+                    self.depth[y, x] = t
+                    self.luma[y, x] = self.display_luma(c)
 
     @ti.kernel
     def _flag(self, threshold: ti.f32, depth_jump: ti.f32):
@@ -358,7 +481,7 @@ class RayMarcher:
         for y, x in self.img:
             c = self.img[y, x] * self.prm[None].exposure
             for a in ti.static(range(3)):
-                v = studio.srgb_ti(studio.filmic_ti(c[a]))
+                v = self.tone(c[a])
                 self.out[y, x, a] = ti.cast(ti.min(v * 255.0 + 0.5, 255.0), ti.u8)
 
     @ti.kernel
@@ -383,13 +506,30 @@ class RayMarcher:
         """This frame's :data:`FrameParams` (one kernel call)."""
         self._set_params(prm)
 
-    def render(self, aa: bool = True, aa_threshold: float = 0.25, depth_jump: float = 0.02):
-        self._shade(0)
+    def render(self, aa: bool = True, aa_threshold: float = 0.25, depth_jump: float = 0.02,
+               sparse: bool = True, similar: float = SIMILAR, depth_similar: float = DEPTH_SIMILAR):
+        """Trace the frame into ``out``; returns the number of supersampled pixels.
+
+        sparse: trace the even-even pixels, then interpolate each other pixel from its traced
+        neighbours where they agree (``_shade`` mode 2) and trace it where they do not: on the
+        default still a third of the rays, and fewer differences from a fine-step reference
+        than the full trace's own sampling noise (benchmarks/bench_render.py --still).
+        """
+        self.n_traced[None] = 0
+        self._shade(0, similar if sparse else -1.0, depth_similar)
+        if sparse:
+            self._shade(2, similar, depth_similar)
         n_aa = 0
         if aa:
             self._flag(aa_threshold, depth_jump)
             n_aa = int(self.n_aa[None])
             if n_aa > 0:
-                self._shade(1)
+                self._shade(1, similar, depth_similar)
         self._tonemap()
         return n_aa
+
+    def traced_centres(self, sparse: bool = True) -> int:
+        """Rays traced for the last frame's pixel centres (all pixels without sparse)."""
+        if not sparse:
+            return self.width * self.height
+        return ((self.width + 1) // 2) * ((self.height + 1) // 2) + int(self.n_traced[None])

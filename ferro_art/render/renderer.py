@@ -59,17 +59,20 @@ class Renderer:
     fov, light_direction, march_step, exposure); container_size: (Lx, Ly, Lz) m; n_max: most
     particles; spike_model: the scene's :class:`ferro_art.spikes.SpikeModel` (None: no spikes).
     particle_spacing: the fluid's spacing (None: estimated from the first frame's positions);
-    smoothing: surface Gaussian sigma in spacings; aa: adaptive supersampling.
+    smoothing: surface Gaussian sigma in spacings; aa: adaptive supersampling; sparse: trace
+    every other pixel and interpolate where its traced neighbours agree (RayMarcher.render).
     """
 
     def __init__(self, render_cfg, container_size, n_max, spike_model=None, *,
-                 particle_spacing=None, smoothing=0.8, aa=True):
+                 particle_spacing=None, smoothing=0.8, aa=True, sparse=True):
         self.size = np.asarray(container_size, float)
         self.n_max = int(n_max)
         self.width, self.height = int(render_cfg.width), int(render_cfg.height)
         self.smoothing = float(smoothing)
         self.aa_threshold = 0.25  # luma step (display space) to a neighbour that triggers AA
         self.aa_depth_jump = 0.02  # relative jump of the fluid's distance that triggers AA
+        self.sparse = bool(sparse)  # trace every other pixel where the neighbours agree (raymarch)
+        self.last_traced = 0  # rays traced for the last frame's pixel centres
         self.spacing = None if particle_spacing is None else float(particle_spacing)
         self.surface = None
         self.spike_grid = None
@@ -202,7 +205,8 @@ class Renderer:
         self.marcher.set_params(self._params())
         t0 = self._tick("spikes", t0)
         self.last_aa_pixels = self.marcher.render(aa=self.aa, aa_threshold=self.aa_threshold,
-                                                   depth_jump=self.aa_depth_jump)
+                                                   depth_jump=self.aa_depth_jump, sparse=self.sparse)
+        self.last_traced = self.marcher.traced_centres(self.sparse)
         t0 = self._tick("march", t0)
         img = self.marcher.out.to_numpy()
         self._tick("readback", t0)

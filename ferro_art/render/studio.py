@@ -67,6 +67,28 @@ def srgb_encode(v):
     return np.where(v <= 0.0031308, 12.92 * v, 1.055 * v ** (1.0 / 2.4) - 0.055)
 
 
+TONE_LUT = 4096  # entries of the tone table (max error 0.0014 of an 8-bit level, tests/test_look.py)
+
+
+def tone_table(n: int = TONE_LUT) -> np.ndarray:
+    """srgb_encode(filmic(x)) at x = s / (1 - s), s = 0, 1/n, ..., 1 (n + 1 entries, float32):
+    the display value of a scene-linear x by linear interpolation in s = x / (1 + x) (the
+    march tones every pixel; two pows and a division each are most of that pass)."""
+    s = np.arange(n + 1, dtype=float) / n
+    x = np.where(s < 1.0, s / np.maximum(1.0 - s, 1e-30), 1e30)
+    return srgb_encode(filmic(np.minimum(x, 1e6))).astype(np.float32)
+
+
+def tone_lookup(table, x):
+    """numpy twin of the march's table lookup (RayMarcher.tone)."""
+    n = len(table) - 1
+    x = np.maximum(np.asarray(x, float), 0.0)
+    f = x / (1.0 + x) * n
+    i = np.minimum(np.floor(f).astype(int), n - 1)
+    w = f - i
+    return table[i] * (1.0 - w) + table[i + 1] * w
+
+
 def luminance(rgb8):
     """Rec. 709 luma of 8-bit sRGB pixels (..., 3), in 0..255 (what the look is measured in)."""
     c = np.asarray(rgb8, float)
@@ -77,7 +99,9 @@ def luminance(rgb8):
 @ti.func
 def fresnel_ti(cos_theta, f0):
     c = ti.min(ti.max(cos_theta, 0.0), 1.0)
-    return f0 + (1.0 - f0) * ti.pow(1.0 - c, 5.0)
+    q = 1.0 - c
+    q2 = q * q
+    return f0 + (1.0 - f0) * q2 * q2 * q  # (1 - c)^5 without pow (per shaded sample)
 
 
 @ti.func

@@ -5,8 +5,9 @@
 
 ``--still``: the default still instead (issue 11's bar: <= 150 ms at 640 x 360 with spikes and AA on
 this CPU): presets/default.toml's fluid and field 1 s after its magnet's closest keyframe
-(tests/data/default_t9.npz), rendered with the preset's [render] settings (camera, grid 96, AA) at
---res (default 640x360).
+(tests/data/default_t9.npz), rendered with the preset's [render] settings (camera, grid 96) at
+--res (default 640x360): AA and the sparse centre pass on (the default), AA off, and every pixel
+traced (sparse off); "rays" is the number of centre rays traced.
 
 Scenes (the brief): a 0.05 m cube container with a pool 0.05 x 0.05 x 0.009 m of particles on
 a lattice of spacing 1.5 mm (6534 particles) or 0.9 mm (31360 particles); without field, and
@@ -134,13 +135,15 @@ def still(args):
     scene = load_preset("presets/default.toml")
     d = np.load("tests/data/default_t9.npz")
     x, h = d["x"], d["h"]
-    print(f"arch {arch}; the default still ({len(x)} particles, grid {scene.render.grid}); ms per frame "
-          f"(median of {args.frames})")
-    print(f"{'size':>9} {'aa':>3} {'surface':>8} {'spikes':>7} {'march':>7} {'readback':>8} {'total':>7} {'aa px':>6}")
+    print(f"arch {arch}; the default still ({len(x)} particles, grid {scene.render.grid}); ms per frame, "
+          f"median of {args.frames} (total also the minimum: this 2-core VM runs at two speeds)")
+    print(f"{'size':>9} {'aa':>3} {'sparse':>6} {'surface':>8} {'spikes':>7} {'march':>7} {'readback':>8} "
+          f"{'total':>7} {'min':>7} {'aa px':>6} {'rays':>7}")
     for w, hh in (args.res if args.res != [(640, 360), (1280, 720)] else [(640, 360)]):
-        for aa in (True, False):
+        for aa, sparse in ((True, True), (False, True), (True, False)):
             r = Renderer(render_settings(scene, w, hh), scene.container.size, len(x),
-                         spike_model(scene.material, scene.spikes, 9.81), particle_spacing=scene.particles.spacing, aa=aa)
+                         spike_model(scene.material, scene.spikes, 9.81), particle_spacing=scene.particles.spacing,
+                         aa=aa, sparse=sparse)
             r.render_numpy(x, h, dt=10.0)  # warm-up (compile); spikes grown
             r.profile = True
             rows = []
@@ -150,8 +153,10 @@ def still(args):
                 ti.sync()
                 rows.append(dict(r.timings, total=(time.perf_counter() - t0) * 1e3))
             med = {k: float(np.median([row[k] for row in rows])) for k in rows[0]}
-            print(f"{w:>4}x{hh:<4} {'on' if aa else 'off':>3} {med['surface']:8.1f} {med['spikes']:7.1f} "
-                  f"{med['march']:7.1f} {med['readback']:8.1f} {med['total']:7.1f} {r.last_aa_pixels:>6}")
+            low = min(row["total"] for row in rows)
+            print(f"{w:>4}x{hh:<4} {'on' if aa else 'off':>3} {'on' if sparse else 'off':>6} {med['surface']:8.1f} "
+                  f"{med['spikes']:7.1f} {med['march']:7.1f} {med['readback']:8.1f} {med['total']:7.1f} {low:7.1f} "
+                  f"{r.last_aa_pixels:>6} {r.last_traced:>7}")
 
 
 if __name__ == "__main__":

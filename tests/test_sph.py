@@ -143,3 +143,29 @@ def test_read_outs_have_documented_shapes():
     assert sim.positions().shape == (n, 3) and sim.velocities().shape == (n, 3) and sim.densities().shape == (n,)
     assert sim.time > 0 and sim.magnetic_field() is None
     assert isinstance(ferro_art.Simulation, type)
+
+
+def _sliver_burst(monkeypatch=None):
+    """Kinetic energy of a settled pool before, and after a 10 us step followed by a full one."""
+    sim = Simulation(column(), arch="cpu")
+    sim.advance(0.3)
+    before = sim.kinetic_energy()
+    sim.step(max_dt=1e-5)  # a sliver: its k carries 1 / (1e-5 s)^2
+    sim.step()
+    sim.step()
+    return before, sim.kinetic_energy()
+
+
+def test_a_sliver_step_does_not_burst_the_next(monkeypatch):
+    # two causes, both in pressure_dfsph: the sliver's density solve must remove only its share
+    # dt / dt_prev of the density error (all of it in 10 us takes ~0.2 m/s), and its stiffness
+    # k ~ error / dt^2, handed on as the warm start of a 100x longer step, must be scaled by
+    # (dt_then / dt)^2 (DFSPH.warm_factor). Measured on this column: KE 5.9e-5 -> 4.3e-5 J with
+    # both; 7.8e-4 J without the warm-start scaling, 0.17 J without the share, 7.9 J without either.
+    before, after = _sliver_burst()
+    assert after < 3.0 * before
+    from ferro_art.engine import pressure_dfsph
+
+    assert pressure_dfsph.DFSPH.warm_factor(1e-5, 1e-3, 2) == pytest.approx(1e-4)
+    assert pressure_dfsph.DFSPH.warm_factor(1e-3, 1e-5, 2) == 1.0  # a shorter step keeps it
+    assert pressure_dfsph.DFSPH.warm_factor(None, 1e-3, 1) == 1.0

@@ -8,7 +8,14 @@ g_i = sum_j V_j grad W_ij + grad rho_w (the walls' map, walls.py):
 Their per-particle stiffness k (pressure / rho0, in m^2/s^2) corrects velocities with
 dv_i = -dt (sum_j V_j (k_i + k_j) grad W_ij + k_i grad rho_w), consistent with the factor a_i.
 Both are warm-started from the previous step; k is clamped at 0 (no tension from pressure), so
-pressure read-out = rho0 * k (the hydrostatic test checks it against rho g z).
+pressure read-out = rho0 * k (the hydrostatic test checks it against rho g z). A solve's k carries
+a 1/dt^2 (density) or 1/dt (divergence) of the step it was solved at, so a warm start handed to a
+longer step is scaled by (dt_then / dt)^2 or dt_then / dt (never up: a shorter step keeps it).
+Without this a sliver step's stiffness reached the next full step as a burst (84 m/s, stop 10).
+And a step shorter than the one before removes only its share dt / dt_prev of the density error
+(the error built up over a step of dt_prev): removing all of it within a 10 us step takes
+velocities of error * h / dt (0.2 m/s for a 5e-4 error), which is the burst itself. Steps of
+one size (a fixed step, the free CFL step) remove all of it, as before.
 
 Reductions that decide the iteration count are summed as 64-bit integers (fixed point), which
 makes them independent of thread order: same preset + seed -> the same iterations and result.
@@ -83,11 +90,14 @@ def _divergence_residual(p: ti.template(), gw: ti.template(), gb: ti.template(),
 
 
 @ti.kernel
-def _density_residual(p: ti.template(), gw: ti.template(), gb: ti.template(), nb_eff: ti.template(), dt: ti.f32) -> ti.i64:
+def _density_residual(p: ti.template(), gw: ti.template(), gb: ti.template(), nb_eff: ti.template(), dt: ti.f32,
+                      share: ti.f32) -> ti.i64:
     total = ti.i64(0)
     for i in range(p.nf[None]):
         pred = p.rho[i] + dt * density_rate(p, gw, gb, i)
         target = ti.max(1.0, p.rho[i] - MAX_DECOMPRESSION)  # rest density unless far compressed
+        # a step shorter than the limits allow removes only its share of the error (see DFSPH)
+        target = p.rho[i] + (target - p.rho[i]) * share
         p.s[i] = pred - target
         total += ti.cast(ti.max(pred - target, 0.0) * FIXED, ti.i64)
     return total
@@ -103,6 +113,12 @@ def _update_k(p: ti.template(), kf: ti.template(), dt: ti.f32, scale: ti.f32):
             new = ti.max(old + p.s[i] * p.factor[i] * scale, 0.0)
         kf[i] = new
         p.s[i] = new - old  # increment applied to velocities below
+
+
+@ti.kernel
+def _scale(kf: ti.template(), n: ti.i32, f: ti.f32):
+    for i in range(n):
+        kf[i] *= f
 
 
 @ti.kernel
@@ -132,6 +148,8 @@ class DFSPH:
         self.gb = ti.Vector.field(3, ti.f32, p.cap)  # the walls' grad rho_w per particle
         self.nb_eff = ti.field(ti.f32, p.cap)  # neighbours, the walls' image counted
         self.last = {"density_iterations": 0, "divergence_iterations": 0, "density_error": 0.0}
+        self.dt_k = None  # the step each warm start was solved at (None: none yet)
+        self.dt_kv = None
 
     def configure(self, scene):
         self.cfg = scene.solver
@@ -139,6 +157,21 @@ class DFSPH:
     def reset(self):
         self.p.k.fill(0.0)  # the warm starts
         self.p.kv.fill(0.0)
+        self.dt_k = self.dt_kv = None
+
+    def warm_dt(self):
+        """(dt of k, dt of kv): what a snapshot of k and kv must keep to be resumed exactly."""
+        return (self.dt_k, self.dt_kv)
+
+    def set_warm_dt(self, v):
+        self.dt_k, self.dt_kv = v
+
+    @staticmethod
+    def warm_factor(dt_then, dt, power):
+        """Scale of a warm start solved at dt_then for a step dt: (dt_then / dt)^power, at most 1."""
+        if dt_then is None or dt <= dt_then:
+            return 1.0
+        return (dt_then / dt) ** power
 
     def before_forces(self, dt_prev):
         """The factor a_i for this step's positions, then D rho / Dt = 0 with last step's dt."""
@@ -148,10 +181,11 @@ class DFSPH:
     def dt_limits(self, h, vmax):
         return {}  # incompressible: no sound speed
 
-    def advance_velocities(self, dt):
-        """v += dt a (non-pressure forces), then the density solve: rho* = rho0."""
+    def advance_velocities(self, dt, dt_prev=None):
+        """v += dt a (non-pressure forces), then the density solve: rho* = rho0 (dt_prev: the
+        step before; a shorter dt removes dt / dt_prev of the density error)."""
         kick(self.p, dt)
-        self.density_solve(dt)
+        self.density_solve(dt, dt_prev)
 
     def stats(self):
         return dict(self.last)
@@ -164,13 +198,17 @@ class DFSPH:
     def compute_factor(self):
         compute_factor(self.p, self.gw, self.gb, self.nb_eff)
 
-    def _solve(self, kf, residual, dt, tol, scale):
+    def _solve(self, kf, residual, dt, tol, scale, dt_then, power, *extra):
         p, n = self.p, self.p.n_fluid
-        # warm start: apply last step's pressure first (Bender & Koschier 2017, section 4.3)
+        # warm start: apply last step's pressure first (Bender & Koschier 2017, section 4.3),
+        # scaled to this step's length (see the module doc)
+        f = self.warm_factor(dt_then, dt, power)
+        if f < 1.0:
+            _scale(kf, n, f)
         _apply(p, self.gw, self.gb, kf, self.dv, dt)
         it, err = 0, 0.0
         while True:
-            err = residual(p, self.gw, self.gb, self.nb_eff, dt) / FIXED / n
+            err = residual(p, self.gw, self.gb, self.nb_eff, dt, *extra) / FIXED / n
             if (it >= self.cfg.min_iterations and err <= tol) or it >= self.cfg.max_iterations:
                 break
             _update_k(p, kf, dt, scale)  # leaves the increments in p.s
@@ -179,11 +217,16 @@ class DFSPH:
         return it, err
 
     def divergence_solve(self, dt):
-        it, err = self._solve(self.p.kv, _divergence_residual, dt, self.cfg.max_divergence_error, RELAX / dt)
+        it, err = self._solve(self.p.kv, _divergence_residual, dt, self.cfg.max_divergence_error, RELAX / dt,
+                              self.dt_kv, 1)
+        self.dt_kv = dt
         self.last["divergence_iterations"] = it
         self.last["divergence_error"] = err
 
-    def density_solve(self, dt):
-        it, err = self._solve(self.p.k, _density_residual, dt, self.cfg.max_density_error, RELAX / (dt * dt))
+    def density_solve(self, dt, dt_prev=None):
+        share = 1.0 if not dt_prev or dt >= dt_prev else dt / dt_prev
+        it, err = self._solve(self.p.k, _density_residual, dt, self.cfg.max_density_error, RELAX / (dt * dt),
+                              self.dt_k, 2, share)
+        self.dt_k = dt
         self.last["density_iterations"] = it
         self.last["density_error"] = err

@@ -49,7 +49,7 @@ class WCSPH:
     def dt_limits(self, h, vmax):
         return {"sound": self.cfl * h / (self.sound_speed + vmax)}
 
-    def advance_velocities(self, dt):
+    def advance_velocities(self, dt, dt_prev=None):  # dt_prev: DFSPH's (no solve here)
         add_pressure_acceleration(self.p, float(self.sound_speed**2))
         kick(self.p, dt)
 

@@ -3,7 +3,7 @@
 The step only orchestrates models, each in its own module:
 - a pressure solver (pressure_dfsph.DFSPH, pressure_wcsph.WCSPH), with one interface:
   ``configure(scene)``, ``reset()``, ``before_forces(dt_prev)`` (DFSPH: the divergence solve),
-  ``dt_limits(h, v_max)`` (WCSPH: its sound speed), ``advance_velocities(dt)`` (the kick of the
+  ``dt_limits(h, v_max)`` (WCSPH: its sound speed), ``advance_velocities(dt, dt_prev)`` (the kick of the
   non-pressure forces and the pressure), ``stats()``, ``pressure_ratio(n)``;
 - named force stages (forces.py: viscosity, surface tension, magnetics), each returning its stats;
 - the container (walls.py's map inside the pressure terms, boundary.py's clamp behind it).
@@ -224,7 +224,7 @@ class Simulation:
                 self.stage_stats[stage.name] = out
         self._lap("forces")
         dt = self._choose_dt(max_dt)
-        self.pressure.advance_velocities(dt)
+        self.pressure.advance_velocities(dt, self.dt)  # self.dt: the step before
         self._lap("pressure_solve")
         drift(p, dt)
         self.stats.clamped = enforce_container(p, self.size_vec, CLAMP_MARGIN * p.spacing)  # the last line: counted

@@ -192,7 +192,8 @@ def settle(scene_dict, t0, seconds, arch):
     sim.time = t0
     sim.advance(seconds)
     snap = {f: getattr(sim.p, f).to_numpy() for f in STATE_FIELDS}
-    snap.update(time=sim.time, dt=sim.dt, max_speed=float(sim.stats.max_speed))
+    snap.update(time=sim.time, dt=sim.dt, max_speed=float(sim.stats.max_speed),
+                warm_dt=getattr(sim.pressure, "warm_dt", lambda: None)())
     return snap
 
 
@@ -209,6 +210,8 @@ def run_sph(scene_dict, dt, sim_time, snap, arch):
     for f in STATE_FIELDS:
         getattr(sim.p, f).from_numpy(snap[f])
     sim.time, sim.dt = snap["time"], min(snap["dt"], dt)
+    if snap.get("warm_dt") is not None:
+        sim.pressure.set_warm_dt(snap["warm_dt"])  # k and kv were solved at these steps
     end = sim.time + sim_time
     timed_wall, timed_sim, its, dts = 0.0, 0.0, [], []
     while sim.time < end - 1e-9:

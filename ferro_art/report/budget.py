@@ -151,7 +151,8 @@ def settle(pipe, t0, seconds):
     sim.time = t0
     sim.advance(seconds)
     snap = {f: getattr(sim.p, f).to_numpy() for f in STATE_FIELDS}
-    snap.update(time=sim.time, dt=sim.dt, max_speed=float(sim.stats.max_speed), n=sim.n)
+    snap.update(time=sim.time, dt=sim.dt, max_speed=float(sim.stats.max_speed), n=sim.n,
+                warm_dt=getattr(sim.pressure, "warm_dt", lambda: None)())
     return snap
 
 
@@ -182,6 +183,8 @@ def run_clip(pipe, scene_dict, snap, cfg, perturb_seed=None, record=False):
     for f in STATE_FIELDS[1:]:
         getattr(sim.p, f).from_numpy(snap[f])
     sim.time, sim.dt = snap["time"], min(snap["dt"], float(scene.solver.max_dt))
+    if snap.get("warm_dt") is not None:
+        sim.pressure.set_warm_dt(snap["warm_dt"])  # k and kv were solved at these steps
     fps = float(pipe.render_cfg.fps)
     n_frames = int(round(cfg["clip"] * fps))
     t_start = sim.time

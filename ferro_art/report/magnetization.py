@@ -251,7 +251,8 @@ def every_study(scene, ks, steps, warm_steps, log, tols=()):
     for _ in range(warm_steps):
         sim.step()
     snap = dict(x=p.x.to_numpy(), v=p.v.to_numpy(), k=p.k.to_numpy(), kv=p.kv.to_numpy(),
-                time=sim.time, dt=sim.dt, steps=sim.steps, warm=stage.solver.warm_state())
+                time=sim.time, dt=sim.dt, steps=sim.steps, warm=stage.solver.warm_state(),
+                warm_dt=getattr(sim.pressure, "warm_dt", lambda: None)())
     rec = {}
     orig = stage.update_field
     x_last = {}
@@ -286,6 +287,8 @@ def every_study(scene, ks, steps, warm_steps, log, tols=()):
         p.k.from_numpy(snap["k"])
         p.kv.from_numpy(snap["kv"])
         sim.time, sim.dt, sim.steps = snap["time"], snap["dt"], snap["steps"]
+        if snap["warm_dt"] is not None:
+            sim.pressure.set_warm_dt(snap["warm_dt"])  # k and kv were solved at these steps
         stage.cfg = cfg
         # every run starts from the snapshot's warm start, not from the previous run's last solve
         stage.reset()

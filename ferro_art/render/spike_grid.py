@@ -134,19 +134,9 @@ class SpikeGrid:
                     ti.atomic_add(self.hsum[I][a], ti.cast(w * hv[a] * _FIXED, ti.i64))
 
     @ti.func
-    def _mirror(self, J):
-        m = self.surf.n_v - 1
-        for a in ti.static(range(3)):
-            if J[a] < 0:
-                J[a] = -J[a]
-            if J[a] > m[a]:
-                J[a] = 2 * m[a] - J[a]
-        return J
-
-    @ti.func
-    def _clamped(self, J):
-        # walls mirror the fluid (as the surface grid's blur does): node -1 is node 1
-        m = self.n_v - 1
+    def _mirror(self, J, m):
+        # walls mirror the fluid (as the surface grid's blur does): node -1 is node 1 of the grid
+        # whose last node index is m (clamped for offsets beyond one reflection)
         for a in ti.static(range(3)):
             if J[a] < 0:
                 J[a] = -J[a]
@@ -154,6 +144,10 @@ class SpikeGrid:
                 J[a] = 2 * m[a] - J[a]
             J[a] = ti.min(ti.max(J[a], 0), m[a])
         return J
+
+    @ti.func
+    def _clamped(self, J):
+        return self._mirror(J, self.n_v - 1)  # a coarse node
 
     @ti.kernel
     def _to_float(self):
@@ -202,7 +196,7 @@ class SpikeGrid:
                 F = I * BLOCK
                 for a in ti.static(range(3)):
                     e = ti.Vector([2 if b == a else 0 for b in range(3)])
-                    gw[a] = self.surf.phi[self._mirror(F + e)] - self.surf.phi[self._mirror(F - e)]
+                    gw[a] = self.surf.phi[self._mirror(F + e, self.surf.n_v - 1)] - self.surf.phi[self._mirror(F - e, self.surf.n_v - 1)]
                 d = ti.Vector([0.0, 0.0, 1.0])
                 if mag > 1e-12:
                     d = hv / mag

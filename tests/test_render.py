@@ -250,3 +250,44 @@ def test_camera_projection_roundtrip():
 
 def test_estimate_spacing():
     assert estimate_spacing(pool()) == pytest.approx(S, rel=1e-3)
+
+
+def dipole_field(P, pos, m):
+    """H of a point dipole m (A m^2) at pos, at the points P (A/m)."""
+    r = P.astype(float) - pos
+    d = np.linalg.norm(r, axis=1, keepdims=True)
+    rh = r / d
+    return ((3.0 * (rh @ m)[:, None] * rh - m) / (4.0 * math.pi * d**3)).astype(np.float32)
+
+
+def test_lattice_flows_with_a_moving_magnet(scene):
+    # issue 11.3: the lattice follows a gliding magnet instead of popping. A dipole 10 mm below the
+    # floor (M = 2.5 Mc over it) moves 0.8 mm along x per frame for 8 frames; the tips (maxima of
+    # the rendered height map) of consecutive frames are matched to their nearest neighbours.
+    from ferro_art.report import look
+
+    r, P = scene
+    r.reset_spikes()
+    zd = -0.010
+    m = np.array([0.0, 0.0, 2.5 * MC / CHI * 2.0 * math.pi * (DEPTH - zd) ** 3])  # on axis: H = 2m / (4 pi d^3)
+    step = 0.0008
+    frames = []
+    for k in range(8):
+        r.render_numpy(P, dipole_field(P, np.array([0.012 + step * k, 0.5 * L, zd]), m), dt=1.0 / 30.0)
+        xs, ys, z = look.height_map(r, (0.002, L - 0.002), (0.002, L - 0.002), 0.0003,
+                                    (DEPTH - 0.001, DEPTH + 0.012), 0.0001)
+        frames.append(look.spike_tips(xs, ys, z, prominence=1.0e-3))
+    lam = 2.0 * math.pi / r.spike_grid.k
+    births, shifts = 0, []
+    for a, b in zip(frames, frames[1:]):
+        assert len(a) >= 5 and len(b) >= 5  # a field of spikes (measured 6-7 tips)
+        d = np.linalg.norm(b[:, None, :2] - a[None, :, :2], axis=-1)
+        near = d.min(axis=1)
+        # every tip was a tip a frame before, within a quarter wavelength (measured: <= 0.15
+        # lambda), but for spikes born at the rim of the moving region (measured: 1 in 7 frames)
+        births += int(np.sum(near > 0.25 * lam))
+        kept = near <= 0.25 * lam
+        shifts.extend((b[kept, 0] - a[d.argmin(axis=1)[kept], 0]).tolist())
+    assert births <= 2
+    # and the tips move with the magnet (measured: median 0.9 mm a frame for its 0.8)
+    assert 0.5 * step < np.median(shifts) < 2.0 * step

@@ -4,16 +4,28 @@ Surface: ``F(p) = phi(p - h(p) d(p)) - 1/2`` where ``phi`` is the fluid fraction
 (``surface.py``) and ``h d`` the spike displacement along the field (``spike_field.py``).
 
 March: blocks of 4^3 cells are walked with a 3-D DDA and empty ones (``SurfaceGrid.occ``)
-skipped; inside occupied blocks the step is the larger of ``march_step`` cells (a fixed
-fraction of the wavelength where spikes are) and the safe distance from the Lipschitz bound of
-``F`` (a Gaussian-smoothed fraction has |grad phi| <= 1 / (sigma sqrt(2 pi)); spikes multiply
-it by at most 1 + slope); the first sign change is refined by bisection, the normal taken by
-tetrahedral differences.
+skipped (a block counts as occupied only if fluid lies within reach of its own spikes,
+``SurfaceGrid.dilate_blocks``); inside occupied blocks the step is the larger of ``march_step``
+cells (a fixed fraction of the wavelength where spikes are) and the safe distance from the
+Lipschitz bound of ``F`` (a Gaussian-smoothed fraction has |grad phi| <= 1 / (sigma sqrt(2 pi));
+spikes multiply it by at most 1 + slope); the first sign change is refined by Illinois regula
+falsi (3 evaluations), the normal taken by tetrahedral differences.
+
+Pixels: the even-even pixel centres are traced; every other pixel is the mean of its traced
+neighbours where they agree (all hit or all miss the fluid, distances and display luma close,
+no glass edge near) and is traced where they do not (``RayMarcher.render``, sparse). On the
+default still that is a third of the rays. Pixels on an edge (silhouette, a spike in front of
+the surface behind it, or a strong brightness step) get 2 more rotated-grid samples, whose march
+starts just before the nearest fluid that the 3 x 3 centre rays around them found.
 
 Shading is the studio's (``studio.py``): the black dielectric reflects the room, the glass
-box adds a faint reflection and bright edges, the filmic curve tones the frame. Pixels on an
-edge (silhouette, a spike in front of the surface behind it, or a strong brightness step) get
-2 more rotated-grid samples.
+box adds a faint reflection and bright edges, the filmic curve (a table, ``studio.tone_table``)
+tones the frame.
+
+Cost on the default still (640 x 360, AA; benchmarks/bench_render.py --still, this project's
+2-core CPU): 2.0-2.6x faster than before these shortcuts in an interleaved A/B (median frame
+156-188 ms against 341-499), and closer to a 6x finer march step than before (624 pixels
+differ by more than 8 levels, 905 before).
 
 Every frame's parameters are one typed record (``params.FrameParams``).
 """

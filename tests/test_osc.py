@@ -538,3 +538,29 @@ def test_rcvbuf_without_the_privilege_is_capped_by_rmem_max_and_says_how_to_rais
             srv.stop()
     assert granted == 2 * rmem_max
     assert "net.core.rmem_max" in caplog.text and f"sysctl -w net.core.rmem_max={want}" in caplog.text
+
+
+def test_parameters_declared_once_feed_the_server_and_the_doc(server):
+    # issue 12.5: one table (ferro_art/io/parameters.py) gives the server each address's arity and
+    # the address table of docs/osc.md; both must follow it
+    from pathlib import Path
+
+    from ferro_art.io import parameters
+
+    doc = (Path(__file__).parents[1] / "docs" / "osc.md").read_text()
+    assert parameters.doc_block() in doc, "docs/osc.md: regenerate with python -m ferro_art.io.parameters"
+    srv, controls = server
+    sample = {"f": 0.5, "i": 1, "s": "b"}
+    for p in parameters.PARAMETERS:
+        address = p.address.replace(parameters.MAGNET, "1")
+        args = [sample[t] for t in p.types]
+        assert srv.handle_datagram(msg(address, *args)), (address, srv.last_reject)
+        if p.types:  # one argument too many is an arity error, for every entry
+            assert not srv.handle_datagram(msg(address, *args, *args[:1]))
+        if p.per_magnet:  # a magnet the show does not have
+            assert not srv.handle_datagram(msg(p.address.replace(parameters.MAGNET, "7"), *args))
+    assert not srv.handle_datagram(msg("/ferro/magnet/0/colour", 0.5))
+    c = srv.counters()
+    assert c["unknown_address"] >= 1
+    assert parameters.lookup("/ferro/magnet/12/position") == (parameters.PARAMETERS[1], "12")
+    assert parameters.lookup("/ferro/magnets") == (None, None)

@@ -1,6 +1,6 @@
 """OSC control server: UDP datagrams -> :class:`ferro_art.controls.Controls`.
 
-Address space (docs/osc.md has it in full, with examples)::
+Address space (declared once in ``io/parameters.py``; docs/osc.md has it in full, with examples)::
 
     /ferro/magnet/<i>/strength      f     0..1, mapped to [strength_min, strength_max]
     /ferro/magnet/<i>/position      f f f 0..1 per axis, mapped to the box [position_min, position_max]
@@ -69,6 +69,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 from ferro_art.controls import Controls
+from ferro_art.io import parameters
 
 log = logging.getLogger(__name__)
 
@@ -654,23 +655,22 @@ class OscServer:
         return reason is None
 
     def _apply(self, address: str, args: tuple) -> None:
-        parts = address.split("/")  # '' 'ferro' ...
-        if len(parts) < 3 or parts[1] != "ferro":
+        # the address, its arity and what it does come from the one table (io/parameters.py)
+        p, idx = parameters.lookup(address)
+        if p is None:
             raise OscReject("unknown_address", address)
         ctl = self.controls
-        if len(parts) == 3:
-            what = parts[2]
-            if what == "reset":
+        kind = p.kind
+        if not p.per_magnet:
+            if kind == "reset":
                 if _switch(args) is not False:  # no argument, or a press (non-zero)
                     ctl.request_reset()
-                return
-            if what == "pause":
+            elif kind == "pause":
                 on = _switch(args)
                 if on is None:
                     raise OscReject("arity", "pause needs 1 argument")
                 ctl.set_paused(on)
-                return
-            if what == "preset":
+            elif kind == "preset":
                 if len(args) != 1:
                     raise OscReject("arity", f"preset needs 1 string, got {len(args)} arguments")
                 if not isinstance(args[0], str):
@@ -679,38 +679,36 @@ class OscServer:
                 if not name or len(name) > PRESET_NAME_MAX or not name.isprintable():
                     raise OscReject("bad_value", "preset name empty, too long or not printable")
                 ctl.request_preset(name)
-                return
-            raise OscReject("unknown_address", address)
-        if len(parts) == 5 and parts[2] == "magnet":
-            idx, what = parts[3], parts[4]
-            if what not in ("strength", "position", "on", "direction", "strength_si", "position_si"):
+            else:  # a table entry without a handler is a bug here, not a bad packet
                 raise OscReject("unknown_address", address)
-            if not idx.isdigit() or not idx.isascii():
-                raise OscReject("bad_index", f"magnet index {idx!r}")
-            i = int(idx)
-            if i >= len(self.ranges):
-                raise OscReject("bad_index", f"no magnet {i} ({len(self.ranges)} magnets)")
-            r = self.ranges[i]
-            if what == "strength":
-                ctl.set_magnet(i, strength=r.strength(_numbers(args, 1)[0]))
-            elif what == "strength_si":
-                ctl.set_magnet(i, strength=r.clamp_strength(_numbers(args, 1)[0]))
-            elif what == "position":
-                ctl.set_magnet(i, position=r.position(_numbers(args, 3)))
-            elif what == "position_si":
-                ctl.set_magnet(i, position=r.clamp_position(_numbers(args, 3)))
-            elif what == "direction":
-                d = _numbers(args, 3)
-                if not any(d):
-                    raise OscReject("bad_value", "direction must not be the zero vector")
-                ctl.set_magnet(i, direction=tuple(d))
-            else:  # on
-                on = _switch(args)
-                if on is None:
-                    raise OscReject("arity", "on needs 1 argument")
-                ctl.set_magnet(i, on=on)
             return
-        raise OscReject("unknown_address", address)
+        if not idx.isdigit() or not idx.isascii():
+            raise OscReject("bad_index", f"magnet index {idx!r}")
+        i = int(idx)
+        if i >= len(self.ranges):
+            raise OscReject("bad_index", f"no magnet {i} ({len(self.ranges)} magnets)")
+        r = self.ranges[i]
+        if kind == "on":
+            on = _switch(args)
+            if on is None:
+                raise OscReject("arity", "on needs 1 argument")
+            ctl.set_magnet(i, on=on)
+            return
+        v = _numbers(args, len(p.types))
+        if kind == "strength":
+            ctl.set_magnet(i, strength=r.strength(v[0]))
+        elif kind == "strength_si":
+            ctl.set_magnet(i, strength=r.clamp_strength(v[0]))
+        elif kind == "position":
+            ctl.set_magnet(i, position=r.position(v))
+        elif kind == "position_si":
+            ctl.set_magnet(i, position=r.clamp_position(v))
+        elif kind == "direction":
+            if not any(v):
+                raise OscReject("bad_value", "direction must not be the zero vector")
+            ctl.set_magnet(i, direction=tuple(v))
+        else:
+            raise OscReject("unknown_address", address)
 
     # -- status out ---------------------------------------------------------------------
     def send_status(self, status: dict) -> bool:

@@ -89,8 +89,8 @@ def cmd_render(args) -> int:
 def cmd_live(args) -> int:
     from .run.live import parse_hostport, run_live
 
-    for name in ("osc", "preview"):
-        v = getattr(args, name)
+    for name in ("osc", "preview", "oscquery"):
+        v = getattr(args, name, None)
         if v is not None:
             try:
                 parse_hostport(v)
@@ -98,6 +98,13 @@ def cmd_live(args) -> int:
                 return _fail(f"--{name}: {e}")
     if args.render_scale is not None and not (0.05 <= args.render_scale <= 1.0):
         return _fail(f"--render-scale must be in 0.05..1, got {args.render_scale}")
+    if getattr(args, "oscquery", None) is not None and args.osc is None:
+        from .scene import load_preset
+
+        sc = load_preset(args.preset)
+        if sc.inputs is None or sc.inputs.osc is None:
+            return _fail(f"--oscquery describes the OSC input, and {args.preset} has none: "
+                         "give --osc HOST:PORT or an [inputs.osc] section")
     return run_live(args)
 
 
@@ -170,6 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
     lv = sub.add_parser("live", help="real-time loop: OSC / audio drive the magnets; stream or preview the picture")
     lv.add_argument("preset", help="preset TOML file (hot-reloaded when it changes)")
     lv.add_argument("--osc", default=None, metavar="HOST:PORT", help="OSC input (default: [inputs.osc] of the preset; none -> no server)")
+    lv.add_argument("--oscquery", default=None, metavar="HOST:PORT",
+                    help="OSCQuery: the OSC namespace as JSON over HTTP (advertised over zeroconf where installed), "
+                         "127.0.0.1 unless a host is given")
     lv.add_argument("--preview", default=None, metavar="HOST:PORT", help="MJPEG-over-HTTP preview (/, /stream.mjpg, /stats.json), 127.0.0.1 unless a host is given")
     lv.add_argument("--stream", default=None, metavar="URL", help="ffmpeg output: file or URL (udp://, srt://, rtmp://, .ts, .mp4), or - for raw RGB to stdout")
     lv.add_argument("--size", type=_size, default=None, help="output size WxH (default: render size)")

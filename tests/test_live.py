@@ -44,17 +44,17 @@ def wait_for(pred, timeout, what, proc=None):
 
 @pytest.fixture(scope="module")
 def live():
-    osc_port, http_port = free_port(socket.SOCK_DGRAM), free_port()
+    osc_port, http_port, oq_port = free_port(socket.SOCK_DGRAM), free_port(), free_port()
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
         [sys.executable, "-m", "ferro_art.cli", "live", str(ROOT / "presets" / "live.toml"),
-         "--osc", f"127.0.0.1:{osc_port}", "--preview", f"127.0.0.1:{http_port}",
+         "--osc", f"127.0.0.1:{osc_port}", "--preview", f"127.0.0.1:{http_port}", "--oscquery", f"127.0.0.1:{oq_port}",
          "--render-scale", "0.5", "--arch", "cpu", "--show", str(ROOT / "presets" / "live.toml")],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
     )
     try:
         wait_for(lambda: get_stats(http_port).get("frame", 0) > 0, 180, "the first stats", proc)
-        yield proc, osc_port, http_port
+        yield proc, osc_port, http_port, oq_port
     finally:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -65,7 +65,7 @@ def live():
 
 
 def test_osc_client_moves_the_magnet(live):
-    proc, osc_port, http_port = live
+    proc, osc_port, http_port, _ = live
     c = SimpleUDPClient("127.0.0.1", osc_port)
     c.send_message("/ferro/magnet/0/position_si", [0.01, 0.03, -0.02])
     c.send_message("/ferro/magnet/0/strength_si", 0.25)
@@ -80,7 +80,7 @@ def test_osc_client_moves_the_magnet(live):
 
 
 def test_malformed_packets_and_flood_leave_it_running(live):
-    proc, osc_port, http_port = live
+    proc, osc_port, http_port, _ = live
     before = get_stats(http_port)["osc"]
     junk = [b"", b"\x00", b"/ferro/magnet/0/strength\x00\x00\x00\x00,f\x00\x00\x00\x00",  # truncated float
             b"/ferro/magnet/0/strength\x00\x00\x00\x00,s\x00\x00\xff\xfe\x00\x00",  # non-UTF-8 string
@@ -106,7 +106,7 @@ def test_malformed_packets_and_flood_leave_it_running(live):
 
 
 def test_mjpeg_preview_serves_jpeg_frames(live):
-    proc, osc_port, http_port = live
+    proc, osc_port, http_port, _ = live
     with urllib.request.urlopen(f"http://127.0.0.1:{http_port}/stream.mjpg", timeout=30) as r:
         assert "multipart/x-mixed-replace" in r.headers["Content-Type"]
         buf, jpegs, t0 = b"", 0, time.monotonic()
@@ -135,3 +135,55 @@ def test_no_osc_section_starts_no_server(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "OSC None AUDIO None MODS []" in r.stdout, r.stdout
+
+
+def get_json(url):
+    with urllib.request.urlopen(url, timeout=5) as r:
+        return json.loads(r.read())
+
+
+def test_oscquery_namespace_discovery_and_values(live):
+    # issue 12.1: the namespace over HTTP from a real client, the OSC port in HOST_INFO, a value
+    # set over OSC in VALUE, and the _oscjson._tcp service found by a zeroconf browse on loopback
+    proc, osc_port, http_port, oq_port = live
+    base = f"http://127.0.0.1:{oq_port}"
+    info = get_json(base + "/?HOST_INFO")
+    assert info["OSC_PORT"] == osc_port and info["OSC_TRANSPORT"] == "UDP"
+    ns = get_json(base + "/")
+    m0 = ns["CONTENTS"]["ferro"]["CONTENTS"]["magnet"]["CONTENTS"]["0"]["CONTENTS"]
+    from ferro_art.io import parameters
+
+    per_magnet = {p.address.rsplit("/", 1)[1] for p in parameters.PARAMETERS if p.per_magnet}
+    assert set(m0) == per_magnet  # every address of the table, nothing else
+    assert m0["strength"]["TYPE"] == "f" and m0["strength"]["RANGE"] == [{"MIN": 0.0, "MAX": 1.0}]
+    assert m0["position_si"]["UNIT"] == ["distance.m"] * 3 and len(m0["position_si"]["RANGE"]) == 3
+    assert m0["strength"]["DESCRIPTION"]
+    assert "pause" in ns["CONTENTS"]["ferro"]["CONTENTS"]
+    SimpleUDPClient("127.0.0.1", osc_port).send_message("/ferro/magnet/0/strength_si", 0.3)
+    wait_for(lambda: abs(get_json(base + "/ferro/magnet/0/strength_si?VALUE")["VALUE"][0] - 0.3) < 1e-6,
+             30, "the OSC value in OSCQuery's VALUE", proc)
+    with pytest.raises(urllib.error.HTTPError):
+        get_json(base + "/ferro/magnet/0/colour")
+
+    from zeroconf import ServiceBrowser, Zeroconf
+
+    zc = Zeroconf(interfaces=["127.0.0.1"])
+    found = []
+
+    class Listener:
+        def add_service(self, zc_, type_, name):
+            si = zc_.get_service_info(type_, name, timeout=2000)
+            if si is not None:
+                found.append(si.port)
+
+        def update_service(self, *a):
+            pass
+
+        def remove_service(self, *a):
+            pass
+
+    try:
+        ServiceBrowser(zc, "_oscjson._tcp.local.", Listener())
+        wait_for(lambda: oq_port in found, 15, "the _oscjson._tcp service over zeroconf")
+    finally:
+        zc.close()

@@ -147,7 +147,7 @@ class Show:
 class LiveLoop:
     def __init__(self, preset_path, arch="auto", fps=None, osc=None, preview=None, stream=None, size=None,
                  frames=None, seconds=None, stats_file=None, render_scale=None, show=None,
-                 audio_in=None, audio_rate=48000, audio_channels=1, stop_event=None):
+                 audio_in=None, audio_rate=48000, audio_channels=1, stop_event=None, oscquery=None):
         self.preset_path = Path(preset_path)
         self.scene = load_preset(self.preset_path)
         self.arch = arch
@@ -169,6 +169,7 @@ class LiveLoop:
         self.event_max_ms = {"reset": None, "switch": None, "reload": None}
         self.osc = None
         self._osc_arg = osc
+        self.oscquery = None
         self.audio_in = None
         self.audio = None
         self._audio_cache: dict = {}
@@ -186,6 +187,12 @@ class LiveLoop:
             log.warning("preview on %s", self.preview.url)
         self._publish(quiet=True)
         self._start_osc()  # input that arrives while compiling is kept: its last values apply at frame 0
+        if oscquery is not None and self.osc is not None:
+            from ..io.oscquery import OscQueryServer
+
+            host, port = parse_hostport(oscquery)
+            self.oscquery = OscQueryServer(self.osc.port, self.osc.ranges, host=host, port=port).start()
+            self.oscquery.set_values(self._magnets(), self.controls.paused)
         if audio_in is not None:
             from ..io.audio_in import LiveAudioInput
 
@@ -432,6 +439,8 @@ class LiveLoop:
                 s.write(img)
             if self.preview is not None:
                 self.preview.write(img)
+            if self.oscquery is not None:  # VALUE as of this frame (a few magnets: cheap)
+                self.oscquery.set_values(self._magnets(), paused)
             if seq_before != lat["seq"]:  # the first frame that reflects a control change
                 lat["seq"] = seq_before
                 lat["last_ms"] = (time.monotonic() - t_change) * 1e3
@@ -458,7 +467,7 @@ class LiveLoop:
         states = self.pipe.sim.magnet_states() if self.pipe is not None else magnet_states(self.scene.magnets, 0.0)
         return [
             {"position": [float(c) for c in m.position], "strength": float(m.strength), "on": bool(m.on),
-             "type": m.type}
+             "type": m.type, "direction": [float(c) for c in m.direction]}
             for m in states
         ]
 
@@ -572,6 +581,8 @@ class LiveLoop:
             os.replace(tmp, self.stats_file)
 
     def close(self):
+        if self.oscquery is not None:
+            self.oscquery.stop()
         if self.osc is not None:
             self.osc.stop()
         if self.audio_in is not None:
@@ -597,7 +608,8 @@ def run_live(args) -> int:
                         stats_file=args.stats_file, render_scale=args.render_scale,
                         show=getattr(args, "show", None), audio_in=getattr(args, "audio_in", None),
                         audio_rate=getattr(args, "audio_rate", 48000),
-                        audio_channels=getattr(args, "audio_channels", 1), stop_event=stop_event)
+                        audio_channels=getattr(args, "audio_channels", 1), stop_event=stop_event,
+                        oscquery=getattr(args, "oscquery", None))
         return loop.run()
     finally:
         if loop is not None:

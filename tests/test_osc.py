@@ -564,3 +564,32 @@ def test_parameters_declared_once_feed_the_server_and_the_doc(server):
     assert c["unknown_address"] >= 1
     assert parameters.lookup("/ferro/magnet/12/position") == (parameters.PARAMETERS[1], "12")
     assert parameters.lookup("/ferro/magnets") == (None, None)
+
+
+def test_magnet_ranges_declared_in_the_preset(tmp_path):
+    # issue 12.5: the performer declares each magnet's control ranges; absent keys are derived
+    from ferro_art.scene import PresetError, load_preset
+
+    def scene(**mag):
+        return {"version": 1, "container": {"size": [0.05, 0.05, 0.03]},
+                "fluid": [{"min": [0, 0, 0], "max": [0.05, 0.05, 0.006]}], "particles": {"spacing": 0.002},
+                "magnets": [{"type": "dipole", "position": [0.025, 0.025, -0.01], "strength": 1.0, **mag}]}
+
+    (r,) = ranges_from_scene(load_preset(scene(strength_min=0.2, strength_max=1.7, response=2.0,
+                                               position_min=[0.01, 0.01, -0.02], position_max=[0.04, 0.04, -0.005])))
+    assert (r.strength_min, r.strength_max, r.response) == (0.2, 1.7, 2.0)
+    assert r.position_min == (0.01, 0.01, -0.02) and r.position_max == (0.04, 0.04, -0.005)
+    # the response curve: half the control gives a quarter of the span, and it inverts
+    assert r.strength(0.5) == pytest.approx(0.2 + 0.25 * 1.5)
+    assert r.strength_control(r.strength(0.3)) == pytest.approx(0.3)
+    assert r.position((0.5, 0.0, 1.0)) == pytest.approx((0.025, 0.01, -0.005))
+    (d,) = ranges_from_scene(load_preset(scene()))  # nothing declared: derived as before
+    assert (d.strength_min, d.strength_max, d.response) == (0.0, 2.0, 1.0)
+    assert d.position_min == (0.0, 0.0, -0.03) and d.position_max == (0.05, 0.05, 0.03)
+    # a broken range names the key
+    with pytest.raises(PresetError, match=r"magnets\[0\]\.position_max"):
+        load_preset(scene(position_min=[0.01, 0.01, 0.0], position_max=[0.04, 0.005, 0.01]))
+    with pytest.raises(PresetError, match=r"magnets\[0\]\.strength_max"):
+        load_preset(scene(strength_min=1.0, strength_max=1.0))
+    with pytest.raises(PresetError, match=r"magnets\[0\]\.response"):
+        load_preset(scene(response=0.0))

@@ -234,9 +234,17 @@ class MagnetRanges:
     strength_max: float
     position_min: tuple
     position_max: tuple
+    response: float = 1.0  # strength = min + u^response (max - min)
 
     def strength(self, u: float) -> float:
-        return self.strength_min + _clamp(u, 0.0, 1.0) * (self.strength_max - self.strength_min)
+        return self.strength_min + _clamp(u, 0.0, 1.0) ** self.response * (self.strength_max - self.strength_min)
+
+    def strength_control(self, s: float) -> float:
+        """The control u in 0..1 that gives strength s (the inverse of :meth:`strength`, clamped)."""
+        span = self.strength_max - self.strength_min
+        if span == 0.0:
+            return 0.0
+        return _clamp((s - self.strength_min) / span, 0.0, 1.0) ** (1.0 / self.response)
 
     def position(self, u: Sequence[float]) -> tuple:
         return tuple(lo + _clamp(c, 0.0, 1.0) * (hi - lo) for c, lo, hi in zip(u, self.position_min, self.position_max))
@@ -250,14 +258,20 @@ class MagnetRanges:
 
 
 def ranges_from_scene(scene, below: float | None = None) -> list[MagnetRanges]:
-    """A default: strength 0..2x the preset's, position box = the container extended ``below``
-    its floor (default: by its own height), i.e. z in [-below, size_z]."""
+    """Each magnet's control ranges as the preset declares them (``strength_min``, ``strength_max``,
+    ``response``, ``position_min``, ``position_max``); what it leaves out is derived: strength
+    0..2x the preset's, position box = the container extended ``below`` its floor (default: by its
+    own height), i.e. z in [-below, size_z]."""
     sx, sy, sz = scene.container.size
     below = sz if below is None else float(below)
     out = []
     for m in scene.magnets:
         s2 = 2.0 * float(m.strength)
-        out.append(MagnetRanges(min(0.0, s2), max(0.0, s2), (0.0, 0.0, -below), (sx, sy, sz)))
+        smin = min(0.0, s2) if getattr(m, "strength_min", None) is None else float(m.strength_min)
+        smax = max(0.0, s2) if getattr(m, "strength_max", None) is None else float(m.strength_max)
+        pmin = (0.0, 0.0, -below) if getattr(m, "position_min", None) is None else tuple(float(c) for c in m.position_min)
+        pmax = (sx, sy, sz) if getattr(m, "position_max", None) is None else tuple(float(c) for c in m.position_max)
+        out.append(MagnetRanges(smin, smax, pmin, pmax, float(getattr(m, "response", 1.0) or 1.0)))
     return out
 
 

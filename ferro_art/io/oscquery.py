@@ -56,8 +56,7 @@ def _value(p, r, m, paused):
     if m is None:
         return None
     if p.kind == "strength" and r is not None:
-        span = r.strength_max - r.strength_min
-        return [0.0 if span == 0 else (float(m["strength"]) - r.strength_min) / span]
+        return [r.strength_control(float(m["strength"]))]
     if p.kind == "position" and r is not None:
         return [0.0 if hi == lo else (float(c) - lo) / (hi - lo)
                 for c, lo, hi in zip(m["position"], r.position_min, r.position_max)]

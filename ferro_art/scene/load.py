@@ -203,6 +203,14 @@ def _check_scene(s: Frozen, src: str) -> None:
     if n < 1:
         raise PresetError("fluid blocks hold no particle at this spacing", "particles.spacing", src)
     for i, m in enumerate(s.magnets):
+        if m.strength_min is not None and m.strength_max is not None and m.strength_min == m.strength_max:
+            raise PresetError(f"strength_min must differ from strength_max (both {m.strength_min})",
+                              f"magnets[{i}].strength_max", src)
+        if m.position_min is not None and m.position_max is not None:
+            for a in range(3):
+                if not m.position_min[a] < m.position_max[a]:
+                    raise PresetError(f"position_min must be below position_max on every axis "
+                                      f"({m.position_min} / {m.position_max})", f"magnets[{i}].position_max", src)
         if sum(c * c for c in m.direction) == 0:
             raise PresetError("direction must not be the zero vector", f"magnets[{i}].direction", src)
         ts = [k.t for k in m.keyframes]

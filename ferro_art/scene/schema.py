@@ -90,6 +90,15 @@ MAGNET = Section(
         "turns": Key("int", 1, "coil: number of turns", lo=1, hi=1_000_000),
         "on": Key("bool", True, "magnet active at t = 0"),
         "keyframes": List(KEYFRAME, "animation over time, sorted by t", max_len=10_000),
+        # live control ranges (OSC's normalised addresses, OSCQuery, the control page)
+        "strength_min": Key("float", None, "live: strength at control 0 (absent: 0, or 2x strength if that is negative)",
+                            lo=-1e9, hi=1e9),
+        "strength_max": Key("float", None, "live: strength at control 1 (absent: 2x strength, or 0)", lo=-1e9, hi=1e9),
+        "response": Key("float", 1.0, "live: strength = min + u^response (max - min) for a control u in 0..1 "
+                        "(1 linear; 2 finer near min)", lo=0.1, hi=10.0, unit=""),
+        "position_min": _vec(None, "live: lower corner of the box positions map onto (absent: the container, "
+                             "extended below its floor by its height)", -10, 10),
+        "position_max": _vec(None, "live: upper corner of that box (absent: the container's top corner)", -10, 10),
     },
     "A magnet. Any number may be given; an empty list (or none) runs no magnetics at all.",
 )

@@ -187,3 +187,49 @@ def test_oscquery_namespace_discovery_and_values(live):
         wait_for(lambda: oq_port in found, 15, "the _oscjson._tcp service over zeroconf")
     finally:
         zc.close()
+
+
+def test_browser_control_page_moves_the_magnet(live):
+    # issue 12.2: /control in a real headless Chromium; every control is an <input> named by the
+    # OSC address it drives, and a slider moves the magnet in /stats.json through OSC's own parser
+    import shutil
+
+    from playwright.sync_api import sync_playwright
+
+    from ferro_art.io import parameters
+    from ferro_art.io.osc import ranges_from_scene
+    from ferro_art.scene import load_preset
+
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        pytest.skip("no Chromium on this machine")
+    proc, osc_port, http_port, _ = live
+    (r,) = ranges_from_scene(load_preset(ROOT / "presets" / "live.toml"))[:1]
+    table = {p.address.replace(parameters.MAGNET, "0") for p in parameters.PARAMETERS}
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=chromium, args=["--no-sandbox"])
+        try:
+            page = browser.new_page()
+            page.goto(f"http://127.0.0.1:{http_port}/control")
+            names = set(page.eval_on_selector_all("input[name]", "els => els.map(e => e.name)"))
+            assert names <= table and {"/ferro/magnet/0/strength", "/ferro/magnet/0/position",
+                                       "/ferro/magnet/0/on", "/ferro/reset", "/ferro/pause", "/ferro/preset"} <= names
+            before = get_stats(http_port)["latency_ms"]
+            page.fill('input[name="/ferro/magnet/0/strength"]', "0.9")
+            want = r.strength(0.9)
+            wait_for(lambda: abs(get_stats(http_port)["magnets"][0]["strength"] - want) < 1e-6 * max(1.0, abs(want)),
+                     30, "the slider's strength in /stats.json", proc)
+            page.wait_for_function("document.getElementById('status').textContent.startsWith('sent')")
+            # the x slider sends all three axes through /ferro/magnet/0/position
+            page.fill('input[name="/ferro/magnet/0/position"][data-axis="0"]', "0.25")
+            want_x = r.position((0.25, 0.0, 0.0))[0]
+            wait_for(lambda: abs(get_stats(http_port)["magnets"][0]["position"][0] - want_x) < 1e-6,
+                     30, "the x slider's position in /stats.json", proc)
+            # a post the OSC parser rejects is answered with its reason, and counted like OSC
+            res = page.evaluate("""() => fetch('/osc', {method: 'POST', body: JSON.stringify(
+                {address: '/ferro/magnet/9/strength', args: [0.5]})}).then(r => r.json())""")
+            assert res["accepted"] is False and "magnet 9" in res["reason"]
+            st = get_stats(http_port)
+            assert st["latency_ms"] is not None and st["latency_ms"] >= 0 and st["latency_ms"] != before
+        finally:
+            browser.close()

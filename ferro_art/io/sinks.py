@@ -554,6 +554,7 @@ class MjpegPreview:
         self._stats_json = b"{}"
         self._viewers = 0
         self._stop = False
+        self._control = None  # (page, handler): /control and POST /osc (set_control)
         self.frames_in = 0
         self.frames_encoded = 0
         preview = self
@@ -585,8 +586,26 @@ class MjpegPreview:
                     self._send(200, "application/json", preview._stats_json)
                 elif path == "/stream.mjpg":
                     preview._serve_stream(self)
+                elif path == "/control" and preview._control is not None:
+                    self._send(200, "text/html; charset=utf-8", preview._control[0])
                 else:
                     self._send(404, "text/plain", b"not found\n")
+
+            def do_POST(self):
+                # the control page's messages: {"address": "/ferro/...", "args": [...]} -> the handler
+                path = self.path.split("?", 1)[0]
+                if path != "/osc" or preview._control is None:
+                    return self._send(404, "text/plain", b"not found\n")
+                n = int(self.headers.get("Content-Length") or 0)
+                if n <= 0 or n > 4096:
+                    return self._send(413, "application/json", b'{"accepted": false, "reason": "size"}')
+                try:
+                    msg = json.loads(self.rfile.read(n))
+                    ok, reason = preview._control[1](msg.get("address"), msg.get("args", []))
+                except Exception as e:  # a bad post is an answer, never a traceback
+                    ok, reason = False, f"bad request: {e}"
+                body = json.dumps({"accepted": bool(ok), "reason": reason}).encode()
+                self._send(200 if ok else 400, "application/json", body)
 
             def _send(self, code, ctype, body):
                 self.send_response(code)
@@ -627,6 +646,11 @@ class MjpegPreview:
             self._frame_seq += 1
             self.frames_in += 1
             self._cond.notify_all()
+
+    def set_control(self, page: bytes, handler) -> None:
+        """Serve the control page at /control and hand its posts to handler(address, args) ->
+        (accepted, reason) (io/control_page.py)."""
+        self._control = (bytes(page), handler)
 
     def set_stats(self, stats: dict) -> None:
         body = json.dumps(stats, default=str).encode()

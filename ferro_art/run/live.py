@@ -187,6 +187,8 @@ class LiveLoop:
             log.warning("preview on %s", self.preview.url)
         self._publish(quiet=True)
         self._start_osc()  # input that arrives while compiling is kept: its last values apply at frame 0
+        if self.preview is not None:
+            self._start_control_page(show)
         if oscquery is not None and self.osc is not None:
             from ..io.oscquery import OscQueryServer
 
@@ -310,6 +312,22 @@ class LiveLoop:
         self.osc = OscServer(self.controls, ranges_from_scene(self.scene), host=host, port=port,
                              status_host=status_host, status_port=status_port).start()
         log.warning("OSC on %s:%d", *self.osc.address)
+
+    def _start_control_page(self, show):
+        """/control on the preview server: its posts go through the OSC server's parser (the one
+        running, or one without a socket where the scene has no OSC input)."""
+        from ..io import control_page
+        from ..io.osc import OscServer, ranges_from_scene
+
+        dispatch = self.osc if self.osc is not None else OscServer(self.controls, ranges_from_scene(self.scene))
+
+        def handle(address, args):
+            if dispatch.handle_datagram(control_page.datagram(address, args)):
+                return True, ""
+            return False, dispatch.last_reject or "rejected"
+
+        names = [Path(p).stem for p in show_presets(self.preset_path, show)]
+        self.preview.set_control(control_page.page(dispatch.ranges, names, self._magnets()), handle)
 
     def _open_stream(self, target):
         from ..io.sinks import FfmpegSink, LiveSink, RawStdoutSink

@@ -493,3 +493,47 @@ def test_preview_page_in_headless_chromium(tmp_path):
     stats = dom[dom.index('<div id="s">'): dom.index("<script>")]
     assert "<b>magnets #0: </b>position (0.02, 0.02, -0.012) \u00b7 strength 0.5" in stats, (stats, r.stderr[-2000:])
     assert "[object Object]" not in stats and "<b>ms: </b>sim.neighbours 3.1" in stats
+
+
+@pytest.mark.parametrize("mode", ["listener", "caller"])
+def test_srt_stream_reaches_an_independent_receiver(mode):
+    # issue 12.3: --stream srt://... as TouchDesigner, OBS or VLC receive it, here an independent
+    # ffmpeg (the receiving command of docs/streaming.md) in the other SRT mode; 45 frames of
+    # a moving bar, decoded back: they arrive in order from the first (measured 42 of 45 in both
+    # modes: the last 3 are still in the MPEG-TS muxer when the sender closes)
+    from ferro_art.io import ffmpeg_exe
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    w, h, n, fps = 160, 90, 45, 30.0
+    other = "caller" if mode == "listener" else "listener"
+    recv = [ffmpeg_exe(), "-hide_banner", "-loglevel", "error", "-i", f"srt://127.0.0.1:{port}?mode={other}",
+            "-f", "rawvideo", "-pix_fmt", "rgb24", "-"]
+    got = {}
+
+    def receive():
+        got["out"] = subprocess.run(recv, capture_output=True, timeout=60).stdout
+
+    th = threading.Thread(target=receive)
+    if mode == "caller":  # the receiver listens first
+        th.start()
+        time.sleep(0.5)
+    sink = FfmpegSink(f"srt://127.0.0.1:{port}?mode={mode}", w, h, fps)
+    if mode == "listener":
+        th.start()
+    # low latency for a live receiver: a keyframe every second, x264's zero-latency tuning (no
+    # B-frames, no lookahead)
+    assert "zerolatency" in sink.cmd and sink.cmd[sink.cmd.index("-g") + 1] == "30"
+    for k in range(n):
+        f = np.zeros((h, w, 3), np.uint8)
+        f[:, 3 * k:3 * k + 10] = 255
+        sink.write(f)
+        time.sleep(1.0 / fps)
+    sink.close()
+    th.join(60)
+    frames = np.frombuffer(got["out"], np.uint8)
+    frames = frames[: len(frames) // (w * h * 3) * w * h * 3].reshape(-1, h, w, 3)
+    idx = [int(np.argmax(fr[h // 2, :, 0] > 128)) // 3 for fr in frames]
+    assert len(frames) >= n - 5
+    assert idx == list(range(len(frames)))

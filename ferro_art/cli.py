@@ -52,6 +52,14 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def _export(text):
+    kinds = [k.strip().lower() for k in text.split(",") if k.strip()]
+    bad = [k for k in kinds if k not in ("ply", "obj", "usd")]
+    if not kinds or bad:
+        raise argparse.ArgumentTypeError(f"expected a comma list of ply, obj, usd; got {text!r}")
+    return ",".join(dict.fromkeys(kinds))
+
+
 def _size(text):
     try:
         w, h = (int(v) for v in text.lower().split("x"))
@@ -161,8 +169,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seconds", type=float, default=None, help="length in simulated seconds (default: output.seconds)")
     r.add_argument("--size", type=_size, default=None, help="frame size WxH (default: render.width x render.height)")
     r.add_argument("--fps", type=float, default=None, help="frames per second (default: render.fps)")
-    r.add_argument("--export", choices=("ply", "obj", "ply,obj"), default=None,
-                   help="also write per frame: particles (PLY), the surface mesh (OBJ, without the procedural spikes), or both")
+    r.add_argument("--export", type=_export, default=None, metavar="ply,obj,usd",
+                   help="also write: particles (PLY) and the surface mesh (OBJ, without the procedural spikes) per "
+                        "frame, and/or one USD file beside the video (the surface with spikes and the magnets, "
+                        "time-sampled; pip install ferro-art[usd]); a comma list")
     r.add_argument("--still", default=None, metavar="PNG", help="also save a frame as a PNG (the last, or --still-at's)")
     r.add_argument("--still-at", type=float, default=None, metavar="SECONDS", help="the still's time (default: the last frame)")
     r.add_argument("--still-size", type=_size, default=None, metavar="WxH",

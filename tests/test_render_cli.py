@@ -9,6 +9,7 @@ from pathlib import Path
 
 import imageio_ffmpeg
 import numpy as np
+import pytest
 
 from ferro_art.io.sinks import probe
 from ferro_art.scene.paper import to_toml
@@ -105,3 +106,57 @@ def test_sigterm_leaves_a_playable_file_with_every_frame(tmp_path):
     assert written >= 5
     n, _ = imageio_ffmpeg.count_frames_and_secs(str(out))
     assert n == written
+
+
+def test_usd_export_reads_back_closed_with_the_magnets(tmp_path):
+    # issue 12.4: one .usdc beside the video: the rendered surface (spikes included) as a
+    # time-sampled mesh and the magnet as a time-sampled transform, in metres at the scene's rate;
+    # read back with pxr
+    from pxr import Usd, UsdGeom
+
+    d = small_scene(particles={"spacing": 0.0015})
+    d["magnets"][0]["strength"] = 1.0  # spikes over the magnet
+    d["magnets"][0]["keyframes"] = [{"t": 0.0, "position": [0.015, 0.015, -0.006]},
+                                    {"t": 0.25, "position": [0.018, 0.015, -0.006]}]
+    f = tmp_path / "u.toml"
+    f.write_text(to_toml(d))
+    out = tmp_path / "u.mp4"
+    r = cli("render", str(f), "--frames", "6", "--out", str(out), "--arch", "cpu", "--export", "usd,obj")
+    assert r.returncode == 0, r.stderr[-2000:]
+    stage = Usd.Stage.Open(str(tmp_path / "u.usdc"))
+    assert UsdGeom.GetStageMetersPerUnit(stage) == 1.0 and UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z
+    assert stage.GetTimeCodesPerSecond() == 24.0 and stage.GetEndTimeCode() == 5
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/ferro/fluid"))
+    assert mesh.GetPointsAttr().GetTimeSamples() == [0, 1, 2, 3, 4, 5]
+    p = np.array(mesh.GetPointsAttr().Get(5))
+    tri = np.array(mesh.GetFaceVertexIndicesAttr().Get(5)).reshape(-1, 3)
+    assert set(mesh.GetFaceVertexCountsAttr().Get(5)) == {3}
+    # bounds: inside the container (30 mm), spanning most of its floor (the magnet heaps the pool),
+    # on the floor, up to the pool's 6 mm depth plus a heap and spikes
+    lo, hi = p.min(0), p.max(0)
+    assert np.all(lo >= 0.0) and np.all(hi <= 0.03 + 1e-7) and lo[2] == 0.0
+    assert np.all(hi[:2] - lo[:2] > 0.02) and 0.005 < hi[2] < 0.03
+    # the spikes are in it: it stands above the same frame's OBJ, the surface without spikes
+    # (measured: 15.2 mm against 12.8)
+    obj = (tmp_path / "u_export" / "surface_00005.obj").read_text().splitlines()
+    top_plain = max(float(l.split()[3]) for l in obj if l.startswith("v "))
+    assert hi[2] > top_plain + 0.0005
+    # closed and consistently oriented: every edge is walked as often one way as the other (no
+    # boundary); surface nets joins two sheets in one cell at a few spots, so a handful of edges
+    # are shared by four triangles (measured 4 of 19,656 half-edges): those are allowed, rarely
+    from collections import Counter
+
+    e = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]).tolist()
+    c = Counter(map(tuple, e))
+    assert all(c[(b, a)] == k for (a, b), k in c.items())
+    assert sum(k > 1 for k in c.values()) <= 0.002 * len(e)
+    # outward: the signed volume is positive and near the fluid's (30 x 30 x 6 mm; spikes are zero-mean)
+    vol = np.einsum("ij,ij->i", p[tri[:, 0]], np.cross(p[tri[:, 1]], p[tri[:, 2]])).sum() / 6.0
+    assert vol == pytest.approx(0.03 * 0.03 * 0.006, rel=0.2)
+    # the magnet: translate samples follow its keyframes (x 15 -> 18 mm over 0.25 s)
+    xf = UsdGeom.Xformable(stage.GetPrimAtPath("/ferro/magnet_0"))
+    ops = {op.GetOpName(): op for op in xf.GetOrderedXformOps()}
+    t = ops["xformOp:translate"]
+    assert t.GetTimeSamples() == [0, 1, 2, 3, 4, 5]
+    assert t.Get(0)[0] == pytest.approx(0.015, abs=1e-9) and t.Get(5)[0] == pytest.approx(0.015 + 0.003 * (5 / 24) / 0.25, abs=1e-6)
+    assert stage.GetPrimAtPath("/ferro/magnet_0").GetAttribute("ferro:strength").Get(3) == pytest.approx(1.0)

@@ -89,7 +89,9 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
     Deterministic: same preset + seed + arch -> the same frames. Frame k uses the audio envelope
     up to k / fps (frame-exact) and the track is muxed in, cut to the video's length. The MP4 is
     fragmented, so Ctrl-C, SIGTERM or even a kill leaves a playable file holding every frame
-    written so far. ``export``: None, "ply" (particles) per frame next to the video.
+    written so far. ``export``: None or a comma list of "ply" (particles) and "obj" (the surface
+    without spikes) per frame in a folder next to the video, "usd" (one .usdc beside it: the
+    surface with spikes and the magnets, time-sampled; io/usd_export.py).
     ``health``: the HealthMonitor to report to (None: a new one; False: none), checked once per
     frame (speed and magnetization after every step too, through the Pipeline's ``step_hooks``); ``strict``: a warning stops
     the render (HealthError) before the frame is written. ``still``: a PNG of the frame at
@@ -124,10 +126,17 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
                           audio=(scene.inputs.audio.file if audio else None),
                           duration=(frames / fps if audio else None))
     exp_dir = None
+    usd = None
     if export:
         export = set(export.split(","))
-        exp_dir = (outp.parent / (outp.stem + "_export")) if not png else folder / "export"
-        exp_dir.mkdir(parents=True, exist_ok=True)
+        if export & {"ply", "obj"}:
+            exp_dir = (outp.parent / (outp.stem + "_export")) if not png else folder / "export"
+            exp_dir.mkdir(parents=True, exist_ok=True)
+        if "usd" in export:  # one .usdc beside the video (inside the folder of a PNG sequence)
+            from ..io.usd_export import UsdWriter
+
+            usd = UsdWriter((folder / f"{folder.name}.usdc") if png else outp.with_suffix(".usdc"), fps,
+                            len(scene.magnets))
     bar = Progress(frames, label="render") if progress else None
     mon = _monitor(scene, health, bar)
     if mon is not None:  # per step: speed and magnetization (cheap); per frame below: energy too
@@ -158,6 +167,10 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
 
                 surf = pipe.renderer.surface
                 write_obj(exp_dir / f"surface_{k:05d}.obj", *surface_nets(surf.phi.to_numpy(), surf.dx))
+            if usd is not None:
+                from ..io.usd_export import fluid_mesh
+
+                usd.add_frame(k, *fluid_mesh(pipe.renderer), pipe.sim.magnet_states())
             written += 1
             if still is not None and k == still_k:
                 still_img = img if still_size is None else _render_still(pipe, still_size)
@@ -172,6 +185,8 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
     finally:
         if sink is not None:
             sink.close()
+        if usd is not None:
+            usd.close()  # an interrupted render keeps the frames it exported
         if bar:
             bar.close()
         if still is not None and (still_img is not None or img is not None):

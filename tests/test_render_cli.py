@@ -121,7 +121,7 @@ def test_usd_export_reads_back_closed_with_the_magnets(tmp_path):
     f = tmp_path / "u.toml"
     f.write_text(to_toml(d))
     out = tmp_path / "u.mp4"
-    r = cli("render", str(f), "--frames", "6", "--out", str(out), "--arch", "cpu", "--export", "usd,obj")
+    r = cli("render", str(f), "--frames", "6", "--out", str(out), "--arch", "cpu", "--export", "usd,obj,ply")
     assert r.returncode == 0, r.stderr[-2000:]
     stage = Usd.Stage.Open(str(tmp_path / "u.usdc"))
     assert UsdGeom.GetStageMetersPerUnit(stage) == 1.0 and UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z
@@ -131,11 +131,19 @@ def test_usd_export_reads_back_closed_with_the_magnets(tmp_path):
     p = np.array(mesh.GetPointsAttr().Get(5))
     tri = np.array(mesh.GetFaceVertexIndicesAttr().Get(5)).reshape(-1, 3)
     assert set(mesh.GetFaceVertexCountsAttr().Get(5)) == {3}
-    # bounds: inside the container (30 mm), spanning most of its floor (the magnet heaps the pool),
-    # on the floor, up to the pool's 6 mm depth plus a heap and spikes
+    # bounds against the particles of the same frame (the PLY): the box of the mesh holds 99 % of
+    # their centres (a few spray particles near a wall are below the surface's level: measured
+    # 1 mm thin at x = 0.4 mm, the mesh from 2.8 mm) and reaches no further than a spacing and a
+    # half beyond them, but upwards, where the spikes stand (< 12 mm over the top particle)
+    raw = (tmp_path / "u_export" / "frame_00005.ply").read_bytes()
+    body = raw[raw.index(b"end_header\n") + len(b"end_header\n"):]
+    x = np.frombuffer(body, "<f4").reshape(-1, 6)[:, :3]
     lo, hi = p.min(0), p.max(0)
-    assert np.all(lo >= 0.0) and np.all(hi <= 0.03 + 1e-7) and lo[2] == 0.0
-    assert np.all(hi[:2] - lo[:2] > 0.02) and 0.005 < hi[2] < 0.03
+    s = 0.0015
+    assert np.all(lo >= 0.0) and np.all(hi <= 0.03 + 1e-7)
+    assert np.mean(np.all((x >= lo - s) & (x <= hi + s), axis=1)) > 0.99
+    assert np.all(lo >= x.min(0) - 1.5 * s) and np.all(hi[:2] <= x.max(0)[:2] + 1.5 * s)
+    assert x.max(0)[2] < hi[2] < x.max(0)[2] + 0.012
     # the spikes are in it: it stands above the same frame's OBJ, the surface without spikes
     # (measured: 15.2 mm against 12.8)
     obj = (tmp_path / "u_export" / "surface_00005.obj").read_text().splitlines()

@@ -86,15 +86,9 @@ def test_block_reach_is_conservative(still):
     occ = surf.occ.to_numpy()[b[:, 0], b[:, 1], b[:, 2]]
     assert occ.min() == 1
     # the spike height at the points (trilinear of the coarse nodes) never exceeds the bound
-    sg = r.spike_grid
-    hd = sg.height_dir.to_numpy()[..., 0]
-    g = np.clip(p[inside] / sg.dxc, 0.0, np.array(hd.shape) - 1 - 1e-4)
-    i = np.floor(g).astype(int)
-    f = g - i
-    a = np.zeros(len(g))
-    for c in np.ndindex(2, 2, 2):
-        w = np.prod([f[:, k] if c[k] else 1.0 - f[:, k] for k in range(3)], axis=0)
-        a += w * hd[i[:, 0] + c[0], i[:, 1] + c[1], i[:, 2] + c[2]]
+    from ferro_art.report.look import coarse_at
+
+    a = coarse_at(r, p[inside], r.spike_grid.height_dir.to_numpy()[..., 0])
     amp = surf.block_amp.to_numpy()[b[:, 0], b[:, 1], b[:, 2]]
     assert np.all(amp >= a * (1.0 - 1e-5))
     # and the reach is tight where spikes are low: well under half the box's blocks are marked

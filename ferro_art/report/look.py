@@ -113,17 +113,22 @@ def lattice_wavelength(tips, shell=1.3):
 
 def ratio_at(renderer, points):
     """M / Mc at points (n, 3), trilinear from the renderer's spike grid (as of its last frame)."""
+    return coarse_at(renderer, points, renderer.spike_grid.ratio.to_numpy())
+
+
+def coarse_at(renderer, points, values):
+    """Trilinear read at points (n, 3) of ``values``, an array on the spike grid's coarse nodes
+    (as the march reads them, spike_field.SpikeField.coarse_lerp)."""
     import numpy as np
 
     sg = renderer.spike_grid
-    r = sg.ratio.to_numpy()
-    g = np.clip(np.asarray(points, float) / sg.dxc, 0.0, np.array(r.shape) - 1 - 1e-4)
+    g = np.clip(np.asarray(points, float) / sg.dxc, 0.0, np.array(values.shape[:3]) - 1 - 1e-4)
     i = np.floor(g).astype(int)
     f = g - i
     out = np.zeros(len(g))
     for c in np.ndindex(2, 2, 2):
         w = np.prod([f[:, a] if c[a] else 1.0 - f[:, a] for a in range(3)], axis=0)
-        out += w * r[i[:, 0] + c[0], i[:, 1] + c[1], i[:, 2] + c[2]]
+        out += w * values[i[:, 0] + c[0], i[:, 1] + c[1], i[:, 2] + c[2]]
     return out
 
 

@@ -426,19 +426,23 @@ class RayMarcher:
                     nq = 1
                     ti.atomic_add(self.n_traced[None], 1)
             t_from = 0.0
-            if mode == 1 and nq > 0:
-                # supersamples lie within the pixel: their march starts a few steps before the
-                # nearest fluid that this pixel's 3 x 3 neighbourhood of centre rays found (at
-                # the box where none did). A feature that no centre ray of the 9 sees can only
-                # be sub-pixel; the samples at spike silhouettes graze the band above the pool,
-                # and this saves two thirds of their samples.
+            if mode >= 1 and nq > 0:
+                # the march of a supersample (mode 1) or of a pixel the sparse pass could not
+                # interpolate (mode 2) starts a few steps before the nearest fluid that the centre
+                # rays of its 3 x 3 neighbourhood found (in mode 2 the traced, even-even ones; at
+                # the box where none did). A feature that none of them sees can only be smaller
+                # than their spacing; the rays at spike silhouettes and highlights graze the band
+                # above the pool, and this saves most of their samples (mode 1: two thirds; mode 2:
+                # the pass takes 0.84 of its time, and 56 more of 230,400 pixels differ from the
+                # fine-step reference by more than 8 levels: single-pixel tip highlights).
                 tmin = 1e30
                 for q in range(9):
                     yy = ti.min(ti.max(y + q // 3 - 1, 0), self.height - 1)
                     xx = ti.min(ti.max(x + q % 3 - 1, 0), self.width - 1)
-                    tq = self.depth[yy, xx]
-                    if tq >= 0.0:
-                        tmin = ti.min(tmin, tq)
+                    if mode == 1 or (yy % 2 == 0 and xx % 2 == 0):
+                        tq = self.depth[yy, xx]
+                        if tq >= 0.0:
+                            tmin = ti.min(tmin, tq)
                 if tmin < 1e29:
                     t_from = tmin - 2.0 * self.prm[None].step_spike
             c = ti.Vector([0.0, 0.0, 0.0])

@@ -248,9 +248,12 @@ class SurfaceGrid:
     # ------------------------------------------------------------------ kernels
     @ti.kernel
     def _clear_mass(self, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32)):
-        # only where the last deposit wrote (its node bbox)
-        for i, j, k in ti.ndrange((lo[0], hi[0]), (lo[1], hi[1]), (lo[2], hi[2])):
-            self.mass[i, j, k] = 0
+        # only where the last deposit wrote (its node bbox). Here and below, region loops run in
+        # parallel over (i, j) and serially along k: a 3-D ndrange with bounds known only at run
+        # time divides twice per node to find (i, j, k), 4.5x the time of the store itself
+        for i, j in ti.ndrange((lo[0], hi[0]), (lo[1], hi[1])):
+            for k in range(lo[2], hi[2]):
+                self.mass[i, j, k] = 0
         for a in range(3):
             self.bbox[a] = 1 << 30
             self.bbox[a + 3] = -1
@@ -275,8 +278,9 @@ class SurfaceGrid:
 
     @ti.kernel
     def _zero_region(self, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32)):
-        for i, j, k in ti.ndrange((lo[0], hi[0]), (lo[1], hi[1]), (lo[2], hi[2])):
-            self.phi[i, j, k] = 0.0
+        for i, j in ti.ndrange((lo[0], hi[0]), (lo[1], hi[1])):
+            for k in range(lo[2], hi[2]):
+                self.phi[i, j, k] = 0.0
 
     @ti.func
     def _fetch(self, src: ti.template(), axis: ti.template(), I, j, vlo, vhi):
@@ -363,11 +367,12 @@ class SurfaceGrid:
     def _core(self, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32), tau: ti.f32):
         # phi = phi_S - b(phi_S) d tau^2 / (d^2 + tau^2), d = phi_S - phi_L (flatten_numpy)
         t2 = tau * tau
-        for i, j, k in ti.ndrange((lo[0], hi[0]), (lo[1], hi[1]), (lo[2], hi[2])):
-            p = self.phi[i, j, k]
-            d = p - self.wide[i, j, k]
-            w = ti.min(ti.max(4.0 * p * (1.0 - p), 0.0), 1.0)
-            self.phi[i, j, k] = p - w * d * t2 / (d * d + t2)
+        for i, j in ti.ndrange((lo[0], hi[0]), (lo[1], hi[1])):
+            for k in range(lo[2], hi[2]):
+                p = self.phi[i, j, k]
+                d = p - self.wide[i, j, k]
+                w = ti.min(ti.max(4.0 * p * (1.0 - p), 0.0), 1.0)
+                self.phi[i, j, k] = p - w * d * t2 / (d * d + t2)
 
     def _flatten(self, blo, bhi, lo, hi, unit):
         """phi_L over the region [lo, hi) from the deposit (nodes [blo, bhi)), then the coring."""
@@ -416,13 +421,15 @@ class SurfaceGrid:
         # occupancy is reset everywhere (last frame's spike dilation).
         for b in ti.grouped(self.occ):
             self.occ[b] = 0
-        for b0, b1, b2 in ti.ndrange((lo[0], hi[0]), (lo[1], hi[1]), (lo[2], hi[2])):
-            b = ti.Vector([b0, b1, b2])
-            m = 0.0
-            for c in ti.grouped(ti.ndrange(BLOCK + 1, BLOCK + 1, BLOCK + 1)):
-                m = ti.max(m, self.phi[b * BLOCK + c])
-            self.block_max[b] = m
-            self.occ[b] = 1 if m >= ISO else 0
+        for b0, b1 in ti.ndrange((lo[0], hi[0]), (lo[1], hi[1])):
+            for b2 in range(lo[2], hi[2]):
+                m = 0.0
+                for c0 in range(BLOCK + 1):
+                    for c1 in range(BLOCK + 1):
+                        for c2 in ti.static(range(BLOCK + 1)):
+                            m = ti.max(m, self.phi[b0 * BLOCK + c0, b1 * BLOCK + c1, b2 * BLOCK + c2])
+                self.block_max[b0, b1, b2] = m
+                self.occ[b0, b1, b2] = 1 if m >= ISO else 0
 
     @ti.kernel
     def _dilate(self, src: ti.template(), dst: ti.template(), axis: ti.template(), r_minus: ti.i32, r_plus: ti.i32):

@@ -37,9 +37,12 @@ defaults: the coring's slope reaches 9/8 near |d| = sqrt(3) tau); ``sigma`` is s
 the ray marcher's bound 1 / (sigma sqrt(2 pi)) stays true (measured on the still pool with a mound:
 0.88 of it; the plain Gaussian reaches 1.12 of its own bound where the pool is compressed).
 
-Speed: the Gaussian passes run unrolled with constant taps (the mirrored/guarded form only near
-the walls and the region's ends): 0.61 of the earlier build's time at the default preset's size;
-with flattening 1.00 of it (benchmarks/bench_surface.py).
+Speed: the Gaussian passes are line passes with their taps in a sliding window (one read per
+output); the three box filters of an axis run in one pass over each line; region loops run in
+parallel over (i, j) and serially along k (a 3-D range with run-time bounds divides twice per
+node). Together 0.55 of the earlier build's time on the default still (one-process A/B,
+benchmarks/bench_render.py --still), the same field to the bit where the passes are unchanged
+and to f32 rounding in the boxes (their intermediate sums now stay in f64).
 """
 
 import math
@@ -231,6 +234,8 @@ class SurfaceGrid:
             self.sigma_wide = max(self.flatten * self.spacing, self.sigma_fine)
             self.box = [box_widths(self.sigma_wide / self.dx[a]) for a in range(3)]
             self.wide = ti.field(ti.f32, shape=self.shape)  # phi_L (and ping-pong buffer)
+            # a line of _box3's local buffer: the axis plus the later boxes' radii at both ends
+            self._box_len = max(self.shape[a] + 2 * sum(w // 2 for w in self.box[a][1:]) for a in range(3))
             self.wtmp = ti.field(ti.f32, shape=self.shape)
             # |grad phi_L| per axis <= the box kernel's peak tap / dx (unimodal taps, phi in [0, 1]);
             # sqrt(3) for any direction. phi_S: 1 / (sigma_S sqrt(2 pi)).
@@ -334,34 +339,51 @@ class SurfaceGrid:
                 dst[J] = acc * scale
 
     @ti.kernel
-    def _box(self, src: ti.template(), dst: ti.template(), axis: ti.template(), r: ti.i32, scale: ti.f64,
-             lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32), vlo: ti.i32, vhi: ti.i32):
-        # box filter of width 2r + 1 along axis by a running sum (f64: exact on the integer deposit,
-        # no drift on floats); one line per thread, lines over the other two axes in [lo, hi),
-        # output along axis in [lo[axis], hi[axis]); order fixed per line: deterministic
+    def _box3(self, src: ti.template(), dst: ti.template(), axis: ti.template(), scale: ti.f64,
+              lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32), vlo: ti.i32, vhi: ti.i32):
+        # the BOX_PASSES box filters of one axis in one pass over each line (one line per thread,
+        # in a local buffer: the lines of a pass no longer go through memory between passes,
+        # 0.2-0.3 of the separate passes' time). The first box runs over the output range widened
+        # by the later boxes' radii, read from the input mirrored at the walls (0 outside [vlo,
+        # vhi): not written this frame); a box of a mirror-symmetric line is mirror-symmetric, so
+        # the widened part equals the mirrored values the later boxes read. Each box is a running
+        # sum in f64 (exact on the integer deposit), done in place: the value a step drops is kept
+        # before it is overwritten.
+        rs = ti.static([w // 2 for w in self.box[axis]])
+        assert ti.static(len(rs) == 3)
+        r1, r2, r3 = ti.static(rs[0], rs[1], rs[2])
         b = ti.static((axis + 1) % 3)
         c = ti.static((axis + 2) % 3)
         for u, v in ti.ndrange((lo[b], hi[b]), (lo[c], hi[c])):
             I = ti.Vector([0, 0, 0])
             I[b] = u
             I[c] = v
-            i0 = lo[axis]
+            buf = ti.Vector([0.0] * ti.static(self._box_len), dt=ti.f64)
+            e0 = lo[axis] - r2 - r3
+            n1 = hi[axis] - lo[axis] + 2 * (r2 + r3)
             acc = ti.cast(0.0, ti.f64)
-            for t in range(-r, r + 1):
-                acc += self._fetch(src, axis, I, i0 + t, vlo, vhi)
-            for i in range(i0, hi[axis]):
-                if i > i0:
-                    if i - r - 1 >= vlo and i + r < vhi:  # both ends written, no mirror (vlo >= 0, vhi <= m)
-                        A = I
-                        A[axis] = i + r
-                        B = I
-                        B[axis] = i - r - 1
-                        acc += ti.cast(src[A], ti.f64) - ti.cast(src[B], ti.f64)
-                    else:
-                        acc += self._fetch(src, axis, I, i + r, vlo, vhi) - self._fetch(src, axis, I, i - r - 1, vlo, vhi)
+            for t in range(-r1, r1 + 1):
+                acc += self._fetch(src, axis, I, e0 + t, vlo, vhi)
+            buf[0] = acc
+            for k in range(1, n1):
+                acc += self._fetch(src, axis, I, e0 + k + r1, vlo, vhi) - self._fetch(src, axis, I, e0 + k - r1 - 1, vlo, vhi)
+                buf[k] = acc
+            for q in ti.static(range(2)):  # the second and third boxes, in place
+                rq = ti.static(r2 if q == 0 else r3)
+                nq = n1 - 2 * r2 if q == 0 else n1 - 2 * (r2 + r3)
+                acc = ti.cast(0.0, ti.f64)
+                for t in range(2 * rq + 1):
+                    acc += buf[t]
+                old = buf[0]
+                buf[0] = acc
+                for k in range(1, nq):
+                    acc += buf[k + 2 * rq] - old
+                    old = buf[k]
+                    buf[k] = acc
+            for k in range(hi[axis] - lo[axis]):
                 J = I
-                J[axis] = i
-                dst[J] = ti.cast(acc * scale, ti.f32)
+                J[axis] = lo[axis] + k
+                dst[J] = ti.cast(buf[k] * scale, ti.f32)
 
     @ti.kernel
     def _core(self, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32), tau: ti.f32):
@@ -378,38 +400,19 @@ class SurfaceGrid:
         """phi_L over the region [lo, hi) from the deposit (nodes [blo, bhi)), then the coring."""
         V = lambda a: ti.Vector([int(v) for v in a])  # noqa: E731
         shape = np.array(self.shape)
-        # per axis: the output range of each pass (what the next needs, within where it can be
-        # non-zero) and the range its input was written over
-        out = []
-        for a in range(3):
-            rs = [w // 2 for w in self.box[a]]
-            nz = []
-            c = 0
-            for r in rs:
-                c += r
-                nz.append((max(blo[a] - c, 0), min(bhi[a] + c, shape[a])))
-            o = [None] * len(rs)
-            need = (lo[a], hi[a])
-            for p_ in range(len(rs) - 1, -1, -1):
-                o[p_] = (max(need[0], nz[p_][0]), min(need[1], nz[p_][1]))
-                need = (need[0] - rs[p_], need[1] + rs[p_])
-            out.append((rs, o))
-        cur_lo, cur_hi = list(blo), list(bhi)  # line ranges: processed axes final, others the deposit's
+        # per axis, lines over the other two: along the processed axes their final range, along
+        # the others the deposit's; the output along the axis: the region, where it can be non-zero
+        cur_lo, cur_hi = list(blo), list(bhi)
         src = self.mass
-        bufs = (self.wide, self.wtmp)
-        n = 0
+        bufs = (self.wide, self.wtmp, self.wide)
         for a in range(3):
-            rs, o = out[a]
-            vrange = (blo[a], bhi[a])
-            for p_, r in enumerate(rs):
-                llo, lhi = list(cur_lo), list(cur_hi)
-                llo[a], lhi[a] = o[p_]
-                dst = bufs[n % 2]
-                scale = (unit if n == 0 else 1.0) / (2 * r + 1)
-                self._box(src, dst, a, r, scale, V(llo), V(lhi), int(vrange[0]), int(vrange[1]))
-                src, vrange = dst, o[p_]
-                n += 1
-            cur_lo[a], cur_hi[a] = o[-1]
+            reach = sum(w // 2 for w in self.box[a])
+            llo, lhi = list(cur_lo), list(cur_hi)
+            llo[a], lhi[a] = max(lo[a], blo[a] - reach, 0), min(hi[a], bhi[a] + reach, shape[a])
+            scale = (unit if a == 0 else 1.0) / float(np.prod(self.box[a]))
+            self._box3(src, bufs[a], a, scale, V(llo), V(lhi), int(blo[a]), int(bhi[a]))
+            src = bufs[a]
+            cur_lo[a], cur_hi[a] = llo[a], lhi[a]
         assert src is self.wide  # an odd number of passes ends in self.wide
         self._core(V(lo), V(hi), self.flatten_tau)
 

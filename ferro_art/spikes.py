@@ -215,18 +215,37 @@ def pattern_coordinates(p, origin, n):
     return rel @ e1, rel @ e2
 
 
-def spike_displacement(u, v, k, height, w_square=0.0, sharpness: float = 1.5):
-    """Signed, zero-mean displacement along the field direction at planform coordinates (u, v).
+TROUGH_FULL = 0.3  # spike height (in onset wavelengths) from which the base sinks by the full <S>
 
-    height is the peak-to-trough spike height (m); the result is height (S - <S>), so a constant
-    height integrates to zero over whole periods.
+
+def trough_weight(height, lambda_c: float):
+    """How much of its <S> the base between spikes of this height sinks: a smoothstep from 0 at
+    height 0 to 1 at TROUGH_FULL lambda_c.
+
+    The zero-mean displacement (the fluid in the spikes comes from the base) is what a settled
+    spiked layer does, but where the height ramps down at the rim of the spiked region it left
+    the low spikes there standing in the trough of their taller neighbours: on the default
+    still, rim tips 0.3 mm tall beside a base sunk 0.5 mm, which reads as dimples. Low spikes
+    now stand on the level surface; tall ones keep the zero mean (the volume they add is
+    measured in tests/test_spikes.py and tests/test_render.py)."""
+    t = np.clip(np.asarray(height, dtype=float) / (TROUGH_FULL * lambda_c), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def spike_displacement(u, v, k, height, w_square=0.0, sharpness: float = 1.5, lambda_c=None):
+    """Signed displacement along the field direction at planform coordinates (u, v).
+
+    height is the peak-to-trough spike height (m); the result is height (S - g <S>) with g the
+    :func:`trough_weight` of the height (lambda_c None: g = 1, zero mean), so a height of at
+    least TROUGH_FULL lambda_c integrates to zero over whole periods.
     """
     s_hex = spike_profile(normalised_hexagonal(u, v, k), sharpness)
     s_sq = spike_profile(normalised_square(u, v, k), sharpness)
     m_hex = profile_mean("hexagonal", sharpness)
     m_sq = profile_mean("square", sharpness)
     w = np.asarray(w_square, dtype=float)
-    return height * ((1.0 - w) * (s_hex - m_hex) + w * (s_sq - m_sq))
+    g = 1.0 if lambda_c is None else trough_weight(height, lambda_c)
+    return height * ((1.0 - w) * (s_hex - g * m_hex) + w * (s_sq - g * m_sq))
 
 
 # --------------------------------------------------------------------------- amplitude

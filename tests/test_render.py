@@ -169,6 +169,43 @@ def test_growth_time_constant_on_grid(scene):
         r.configure(r.cfg, model)
 
 
+def test_low_spikes_stand_on_the_level(scene):
+    # below TROUGH_FULL lambda_c of height the base sinks by only g <S> (spikes.trough_weight):
+    # the low spikes at the rim of a spiked region (and growing ones) stand on the level surface
+    # instead of in a trough. beta 0.1 at M = 1.5 Mc: height 0.15 lambda_c, g = 1/2
+    r, P = scene
+    model = r.spike_model
+    try:
+        low = dataclasses.replace(model, beta=0.1)
+        r.configure(r.cfg, low)
+        r.reset_spikes()
+        r.render_numpy(P, None)
+        z_flat = surface_height(r, 0.5 * L, 0.5 * L)
+        r.reset_spikes()
+        r.render_numpy(P, uniform_field(len(P), 1.5))
+        a = sp.spike_height(1.5 * MC, MC, LAM_C, 0.1)
+        assert r.spike_grid.height_dir.to_numpy()[..., 0].max() == pytest.approx(a, rel=0.02)
+        g = float(sp.trough_weight(a, LAM_C))
+        assert g == pytest.approx(0.5)
+        mean = sp.profile_mean("hexagonal")
+        ox, oy, _ = r.spike_grid.origin
+        k = r.spike_grid.k
+        vx, vy = ox + 2.0 * math.pi / (math.sqrt(3.0) * k), oy + 2.0 * math.pi / (3.0 * k)
+        rise = surface_height(r, ox, oy) - z_flat
+        sink = z_flat - surface_height(r, vx, vy)
+        assert rise == pytest.approx(a * (1.0 - g * mean), rel=0.05)
+        # the zero-mean base would sink by a <S> (twice this): 0.2 of it tells the two apart
+        assert sink == pytest.approx(g * a * mean, abs=0.2 * a * mean)
+        # the numpy twin gives the same displacement
+        u, v = sp.pattern_coordinates(np.array([[ox, oy, z_flat], [vx, vy, z_flat]]), r.spike_grid.origin,
+                                      r.spike_grid.mean_dir)
+        twin = sp.spike_displacement(u, v, k, a, lambda_c=LAM_C)
+        assert twin == pytest.approx([rise, -sink], abs=0.05 * a)
+    finally:
+        r.configure(r.cfg, model)
+        r.reset_spikes()
+
+
 def test_spikes_tilt_with_inclined_field(scene):
     r, P = scene
     r.reset_spikes()

@@ -20,6 +20,7 @@ FrameParams = ti.types.struct(
     ndir=vec3,  # mean spike direction
     e1=vec3, e2=vec3,  # planform axes, normal to ndir
     mean_hex=ti.f32, mean_sq=ti.f32,  # <S> of each planform (zero-mean displacement)
+    trough_full=ti.f32,  # spike height from which the base sinks by the full <S> (spikes.trough_weight)
     pattern=ti.i32,  # 0 auto, 1 hexagonal, 2 square
     square_above=ti.f32, square_band=ti.f32,
 )

@@ -154,6 +154,7 @@ class Renderer:
             origin=v3(sg.origin if sg.origin is not None else (0.0, 0.0, 0.0)),
             ndir=v3(sg.mean_dir), e1=v3(e1), e2=v3(e2),
             mean_hex=sp.profile_mean("hexagonal", m.sharpness), mean_sq=sp.profile_mean("square", m.sharpness),
+            trough_full=sp.TROUGH_FULL * float(sg.lambda_c),
             pattern=self._pattern(m), square_above=float(m.square_above), square_band=float(m.square_band),
         )
 
@@ -196,11 +197,11 @@ class Renderer:
             reach = sg.update(x_field, None, n, dt)  # no field: spikes decay
             if not self.spikes_enabled:
                 reach = 0.0
-        # spikes rise (1 - <S>) of their height along the mean direction and sink <S>; 5 % margin
+        # spikes rise at most their height along the mean direction (the base of low ones does not
+        # sink: spikes.trough_weight) and sink <S> of it; 5 % margin
         sharp = (self.spike_model or _NO_SPIKES).sharpness
         means = (sp.profile_mean("hexagonal", sharp), sp.profile_mean("square", sharp))
-        self.surface.dilate_blocks(reach, sg.height, direction=sg.mean_dir,
-                                   up_fraction=min(1.0, 1.05 * (1.0 - min(means))),
+        self.surface.dilate_blocks(reach, sg.height, direction=sg.mean_dir, up_fraction=1.0,
                                    down_fraction=min(1.0, 1.05 * max(means)))
         self.marcher.set_params(self._params())
         t0 = self._tick("spikes", t0)

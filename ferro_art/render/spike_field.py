@@ -3,7 +3,8 @@
 The spike grid (``spike_grid.py``) holds per coarse node the spike height and the outward field
 direction; here they are read trilinearly and the procedural planform is evaluated at the point:
 eq. 14 hexagons or the eq.-13 square pattern (``ferro_art.spikes`` has the numpy twins), shaped
-to cones with rounded bases (``spikes.spike_profile``, q = 1.5) and made zero-mean.
+to cones with rounded bases (``spikes.spike_profile``, q = 1.5) and made zero-mean where the
+spikes are tall (``spikes.trough_weight``).
 
 The pattern coordinates (u, v) are those of p on the plane normal to the mean spike direction n
 (the lattice is regular in metres over the whole region, however high the mound), and the
@@ -92,5 +93,9 @@ class SpikeField:
                 if w > 0.0:
                     s_sq = self.shaped((ti.cos(k * u) + ti.cos(k * v) + 2.0) * 0.25)
                 S = (1.0 - w) * s_hex + w * s_sq
-                disp = a * ((1.0 - w) * (s_hex - prm.mean_hex) + w * (s_sq - prm.mean_sq))
+                # the base sinks by g <S>: fully under tall spikes (zero mean), not under the low
+                # ones at the rim of the spiked region (spikes.trough_weight)
+                tg = ti.min(a / prm.trough_full, 1.0)
+                g = tg * tg * (3.0 - 2.0 * tg)
+                disp = a * ((1.0 - w) * (s_hex - g * prm.mean_hex) + w * (s_sq - g * prm.mean_sq))
         return disp, d, S, a

@@ -223,11 +223,11 @@ def trough_weight(height, lambda_c: float):
     height 0 to 1 at TROUGH_FULL lambda_c.
 
     The zero-mean displacement (the fluid in the spikes comes from the base) is what a settled
-    spiked layer does, but where the height ramps down at the rim of the spiked region it left
-    the low spikes there standing in the trough of their taller neighbours: on the default
-    still, rim tips 0.3 mm tall beside a base sunk 0.5 mm, which reads as dimples. Low spikes
-    now stand on the level surface; tall ones keep the zero mean (the volume they add is
-    measured in tests/test_spikes.py and tests/test_render.py)."""
+    spiked layer does, but where the height ramps down at the rim of the spiked region it sank
+    the base around the low spikes there too: a shallow trench with small bumps in it (on the
+    default still, below a tenth of the tallest height: base 0.09 mm down, bumps 0.37 mm up; now
+    0.02 and 0.43 mm). Low spikes now stand on the level surface; tall ones keep the zero mean
+    (the volume change of a spiked pool stays < 1 %, tests/test_render.py)."""
     t = np.clip(np.asarray(height, dtype=float) / (TROUGH_FULL * lambda_c), 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
 

@@ -296,6 +296,67 @@ class Simulation:
             pieces = 2
         return self.step(max_dt=left / pieces)
 
+    # ---- snapshot (a frame cache resumes from it: run/cache.py) -------------------------------
+    # every field a later step reads before writing it: positions, velocities, the volumes, the
+    # DFSPH warm starts (k, kv) and, to be safe, what a step recomputes (a, rho, factor, normal),
+    # so that a restored run steps exactly as the run it was taken from
+    SNAPSHOT_FIELDS = ("x", "v", "a", "vol", "rho", "factor", "k", "kv", "normal")
+    _MAG_FIELDS = ("H", "M")  # the magnetization solver's (H is read by the steps between solves)
+    _MAG_COUNTERS = ("calls", "unconverged", "solves", "matvecs", "steps")
+
+    def snapshot(self) -> dict:
+        """The whole dynamic state as numpy arrays and plain values (restore() takes it back):
+        stepping on from a restored snapshot gives the same particles, bit for bit, as stepping
+        on from the moment it was taken (tests/test_cache.py)."""
+        p = self.p
+        snap = {f"p.{f}": getattr(p, f).to_numpy() for f in self.SNAPSHOT_FIELDS}
+        snap["walls.gamma"] = np.float64(p.walls.gamma[None])
+        meta = dict(n=self.n, time=self.time, steps=self.steps, dt=self.dt, dt_free=self.dt_free,
+                    clamped_worst=self.clamped_worst, shape=repr(self.shape),
+                    warm_dt=getattr(self.pressure, "warm_dt", lambda: None)())
+        m = self.magnetics
+        if m is not None:
+            for f in self._MAG_FIELDS:
+                snap[f"mag.{f}"] = getattr(m.solver, f).to_numpy()
+            snap["mag.h_ext"] = m.h_ext.to_numpy()
+            snap["mag.h_ext_solved"] = m.h_ext_solved.to_numpy()
+            w = m.solver.warm_state()
+            if w is not None:
+                snap["mag.warm_h"] = w["h"]
+                if w["h_ext"] is not None:
+                    snap["mag.warm_h_ext"] = w["h_ext"]
+            meta["mag"] = {c: int(getattr(m, c)) for c in self._MAG_COUNTERS}
+        snap["meta"] = meta
+        return snap
+
+    def restore(self, snap: dict) -> None:
+        """Take back a :meth:`snapshot` of a Simulation of the same scene shape (ValueError otherwise)."""
+        meta = snap["meta"]
+        if meta["shape"] != repr(self.shape):
+            raise ValueError(f"snapshot of another scene shape: {meta['shape']} (this one: {self.shape!r})")
+        p = self.p
+        self.n = int(meta["n"])
+        p.set_count(self.n)
+        for f in self.SNAPSHOT_FIELDS:
+            getattr(p, f).from_numpy(np.asarray(snap[f"p.{f}"]))
+        p.walls.gamma[None] = float(snap["walls.gamma"])
+        self.time, self.steps = float(meta["time"]), int(meta["steps"])
+        self.dt, self.dt_free = float(meta["dt"]), float(meta["dt_free"])
+        self.clamped_worst = int(meta["clamped_worst"])
+        if meta.get("warm_dt") is not None and hasattr(self.pressure, "set_warm_dt"):
+            self.pressure.set_warm_dt(tuple(meta["warm_dt"]))
+        m = self.magnetics
+        if m is not None:
+            for f in self._MAG_FIELDS:
+                getattr(m.solver, f).from_numpy(np.asarray(snap[f"mag.{f}"]))
+            m.h_ext.from_numpy(np.asarray(snap["mag.h_ext"]))
+            m.h_ext_solved.from_numpy(np.asarray(snap["mag.h_ext_solved"]))
+            m.solver._warm = None
+            if "mag.warm_h" in snap:
+                m.solver.set_warm_start(snap["mag.warm_h"], snap.get("mag.warm_h_ext"))
+            for c, v in meta["mag"].items():
+                setattr(m, c, int(v))
+
     # ---- read-outs (numpy) ----------------------------------------------------------------
     def positions(self) -> np.ndarray:
         return self.p.x.to_numpy()[: self.n]

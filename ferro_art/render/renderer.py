@@ -64,7 +64,10 @@ class Renderer:
     """
 
     def __init__(self, render_cfg, container_size, n_max, spike_model=None, *,
-                 particle_spacing=None, smoothing=0.8, aa=True, sparse=True):
+                 particle_spacing=None, smoothing=0.8, aa=True, sparse=True, march=True):
+        # march=False: surface and spike state only, no ray marcher (a frame cache's simulate
+        # pass, run/cache.py, keeps the spike history without paying for the image fields)
+        self.with_marcher = bool(march)
         self.size = np.asarray(container_size, float)
         self.n_max = int(n_max)
         self.width, self.height = int(render_cfg.width), int(render_cfg.height)
@@ -117,7 +120,7 @@ class Renderer:
         # spikes and droplets keep the fine one (still pool 0.045 -> 0.029 spacings RMS)
         self.surface = SurfaceGrid(self.size, int(self.cfg.grid), spacing, self.smoothing, flatten=FLATTEN)
         self.spike_grid = SpikeGrid(self.surface, self.spike_model or _NO_SPIKES)
-        self.marcher = RayMarcher(self.surface, self.spike_grid, self.width, self.height)
+        self.marcher = RayMarcher(self.surface, self.spike_grid, self.width, self.height) if self.with_marcher else None
 
     def _setup_camera(self, target_guess):
         target = self.cfg.camera_target
@@ -180,6 +183,12 @@ class Renderer:
         h_field: ti.Vector.field(3, f32) of the field H (A/m) at the particles, or None (no
         spikes); dt advances the spike growth/decay state. Returns (height, width, 3) uint8.
         """
+        reach = self.update_state(x_field, n, h_field, dt)
+        return self.march(reach)
+
+    def update_state(self, x_field, n, h_field=None, dt=1.0 / 30.0) -> float:
+        """The first half of :meth:`render`: the surface grid from the positions and the spike
+        state advanced by dt (the camera aimed on the first frame). Returns the spikes' reach (m)."""
         n = int(n)
         if self.surface is None or self.camera is None:
             pos = x_field.to_numpy()[:n] if n > 0 else np.zeros((0, 3))
@@ -188,7 +197,7 @@ class Renderer:
             self._setup_camera(pos.mean(axis=0) if n > 0 else 0.5 * self.size)
         t0 = time.perf_counter()
         self.surface.build(x_field, n)
-        t0 = self._tick("surface", t0)
+        self._t_stage = self._tick("surface", t0)
         sg = self.spike_grid
         if self.spikes_enabled and h_field is not None:
             reach = sg.update(x_field, h_field, n, dt)
@@ -196,6 +205,12 @@ class Renderer:
             reach = sg.update(x_field, None, n, dt)  # no field: spikes decay
             if not self.spikes_enabled:
                 reach = 0.0
+        return reach
+
+    def march(self, reach: float):
+        """The second half of :meth:`render`: blocks dilated by the spikes' reach, ray march, read back."""
+        sg = self.spike_grid
+        t0 = self._t_stage
         # spikes rise (1 - <S>) of their height along the mean direction and sink <S>; 5 % margin
         sharp = (self.spike_model or _NO_SPIKES).sharpness
         means = (sp.profile_mean("hexagonal", sharp), sp.profile_mean("square", sharp))
@@ -211,6 +226,30 @@ class Renderer:
         img = self.marcher.out.to_numpy()
         self._tick("readback", t0)
         return img
+
+    # ---- a frame from a stored state (run/cache.py) -------------------------------------------
+    def camera_target(self):
+        """Where the camera looks (m), or None before the first frame aimed it."""
+        return None if self.camera is None else np.asarray(self.camera.target, float)
+
+    def aim(self, target) -> None:
+        """Aim the camera at ``target`` (m), as the first frame did (the preset's camera_target wins)."""
+        self._setup_camera(target)
+
+    def render_state(self, x_field, n, spike_state: dict, camera_target) -> np.ndarray:
+        """The frame :meth:`render` drew for these positions, from its stored spike state
+        (``SpikeGrid.get_state`` after that frame's update) and camera target: the surface is built
+        from the positions, the spike state restored (no update, so no dt), then the same march."""
+        n = int(n)
+        if self.surface is None:
+            pos = x_field.to_numpy()[:n] if n > 0 else np.zeros((0, 3))
+            self._build(estimate_spacing(pos) if n > 1 else float(self.size.max()) / 64.0)
+        self.aim(camera_target)
+        t0 = time.perf_counter()
+        self.surface.build(x_field, n)
+        self._t_stage = self._tick("surface", t0)
+        self.spike_grid.set_state(spike_state)
+        return self.march(self.spike_grid.max_height if self.spikes_enabled else 0.0)
 
     def reset_spikes(self):
         """Forget the spike state (as after a long time without field)."""

@@ -329,6 +329,34 @@ class SpikeGrid:
         self.max_height = 0.0
         self.max_ratio = 0.0
 
+    # the fields a frame's march and block dilation read after update(), plus the state the next
+    # update integrates from (on, state_height): a frame cache (run/cache.py) stores these so a
+    # frame can be rendered without re-running the spike history before it
+    STATE_FIELDS = ("on", "state_height", "height", "height_dir", "ratio")
+
+    def get_state(self) -> dict:
+        """The spike state as of the last update: numpy copies of :attr:`STATE_FIELDS` and the
+        pattern parameters (k, origin, mean_dir, max_height, max_ratio)."""
+        st = {name: getattr(self, name).to_numpy() for name in self.STATE_FIELDS}
+        st.update(k=np.float64(self.k), mean_dir=np.asarray(self.mean_dir, np.float64),
+                  origin=np.full(3, np.nan) if self.origin is None else np.asarray(self.origin, np.float64),
+                  max_height=np.float64(self.max_height), max_ratio=np.float64(self.max_ratio))
+        return st
+
+    def set_state(self, st: dict) -> None:
+        """Restore what :meth:`get_state` returned (a grid of the same shape); no update is run."""
+        for name in self.STATE_FIELDS:
+            a = np.asarray(st[name])
+            if a.shape[:3] != self.shape:
+                raise ValueError(f"spike state {name}: shape {a.shape} does not fit this grid {self.shape}")
+            getattr(self, name).from_numpy(a)
+        origin = np.asarray(st["origin"], np.float64)
+        self.origin = None if np.isnan(origin).any() else origin
+        self.k = float(st["k"])
+        self.mean_dir = np.asarray(st["mean_dir"], np.float64)
+        self.max_height = float(st["max_height"])
+        self.max_ratio = float(st["max_ratio"])
+
     def update(self, x, h, n, dt):
         """Deposit the field of n particles, update the spike state by dt, refresh k and origin."""
         self._clear()

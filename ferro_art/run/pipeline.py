@@ -22,6 +22,16 @@ def render_settings(scene, width=None, height=None, fps=None):
     return with_changes(cfg, **changes) if changes else cfg
 
 
+def renderer_look(scene, render_cfg) -> dict:
+    """The Renderer's look arguments for a scene: its spike model (None without magnets) and AA."""
+    from .. import spikes
+
+    # method "external": the H handed over is the applied field, not the field in the fluid
+    model = spikes.spike_model(scene.material, scene.spikes, float(np.linalg.norm(scene.solver.gravity)) or 9.81,
+                               applied_field=scene.magnetization.method == "external") if scene.magnets else None
+    return dict(spike_model=model, aa=bool(render_cfg.aa))
+
+
 @dataclass
 class FrameInfo:
     """What one frame did: simulation steps, whether all of the frame's simulated time ran
@@ -49,12 +59,7 @@ class Pipeline:
         self.resets = 0
 
     def _look(self, scene) -> dict:
-        from .. import spikes
-
-        # method "external": the H handed over is the applied field, not the field in the fluid
-        model = spikes.spike_model(scene.material, scene.spikes, float(np.linalg.norm(scene.solver.gravity)) or 9.81,
-                                   applied_field=scene.magnetization.method == "external") if scene.magnets else None
-        return dict(spike_model=model, aa=bool(self.render_cfg.aa))
+        return renderer_look(scene, self.render_cfg)
 
     # ---- life cycle ------------------------------------------------------------------------
     def shape(self, scene=None) -> tuple:

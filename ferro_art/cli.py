@@ -36,6 +36,10 @@ def _health(scene):
 
 
 def cmd_simulate(args) -> int:
+    if args.cache is None and (args.frames is not None or args.force):
+        return _fail("--frames and --force go with --cache DIR (a frame cache)")
+    if args.cache is not None and args.format != "npz":
+        return _fail("--format: a frame cache has its own format (docs/cache.md); leave --format out with --cache")
     scene = load_preset(args.preset)
     from .run.offline import simulate_to_frames
 
@@ -43,6 +47,18 @@ def cmd_simulate(args) -> int:
     fps = args.fps if args.fps else (scene.render.fps if scene.render else 30.0)
     seconds = args.seconds if args.seconds is not None else (scene.output.seconds if scene.output else 2.0)
     health = _health(scene)
+    if args.cache is not None:
+        from .run.cache import simulate_to_cache
+
+        # the frames `render --seconds S` renders: frame k at k / fps, k < round(S fps)
+        frames = args.frames if args.frames is not None else max(1, int(round(seconds * fps)))
+        try:
+            m = simulate_to_cache(scene, args.preset, args.cache, frames, fps, arch=args.arch, force=args.force,
+                                  health=health, strict=args.strict)
+        finally:
+            print(health.summary(), file=sys.stderr)
+        print(f"the cache {args.cache} holds {m['frames_complete']} frames at {m['fps']:g} fps", file=sys.stderr)
+        return 0
     try:
         n = simulate_to_frames(scene, out, seconds=seconds, fps=fps, arch=args.arch, fmt=args.format,
                                health=health, strict=args.strict)
@@ -70,7 +86,34 @@ def _size(text):
     return w, h
 
 
+def _cluster_args(args):
+    """Checks of --workers / --ray-address before anything is built; Ray missing -> exit 2."""
+    if args.ray_address is not None and args.workers is None:
+        return _fail("--ray-address goes with --workers N")
+    if args.workers is not None:
+        if args.workers < 1:
+            return _fail(f"--workers must be at least 1, got {args.workers}")
+        from .run.cluster import ClusterError, require_ray
+
+        try:
+            require_ray()
+        except ClusterError as e:
+            return _fail(str(e))
+    return None
+
+
 def cmd_render(args) -> int:
+    bad = _cluster_args(args)
+    if bad is not None:
+        return bad
+    if args.from_cache is not None:
+        return _render_from_cache(args)
+    if args.preset is None:
+        return _fail("render needs a PRESET (or --from-cache DIR)")
+    if args.workers is not None:
+        return _render_on_workers(args)
+    if args.cache is not None:
+        return _fail("--cache goes with --workers N (render PRESET --workers N simulates into it first)")
     scene = load_preset(args.preset)
     from .run.offline import render_to_video
     from .run.pipeline import render_settings
@@ -92,6 +135,86 @@ def cmd_render(args) -> int:
         print(health.summary(), file=sys.stderr)
     print(f"wrote {n} frames to {out}", file=sys.stderr)
     return 0
+
+
+_NOT_FROM_CACHE = ("export", "still", "still_at", "still_size", "contact_sheet", "seconds", "cache")
+
+
+def _render_from_cache(args, cache=None, frames=None) -> int:
+    """render --from-cache DIR: the cached frames, here or on --workers Ray workers."""
+    from .run.cache import preset_hash, read_manifest
+
+    cache = Path(cache or args.from_cache)
+    if args.from_cache is not None:
+        given = [n for n in _NOT_FROM_CACHE if getattr(args, n, None) not in (None, False)]
+        if given:
+            return _fail("with --from-cache: " + ", ".join("--" + n.replace("_", "-") for n in given) +
+                         " not supported (render the preset itself for those)")
+    m = read_manifest(cache)
+    if args.fps is not None and float(args.fps) != float(m["fps"]):
+        return _fail(f"--fps {args.fps:g}: the cache {cache} was simulated at {m['fps']:g} fps "
+                     "(the frame rate is part of the simulation)")
+    if args.preset is not None and args.from_cache is not None:
+        scene = load_preset(args.preset)
+        if preset_hash(args.preset, m["fps"], m["arch"], scene) != m["preset_hash"]:
+            return _fail(f"{args.preset} is not the preset the cache {cache} was made from ({m.get('preset')}, "
+                         "or its options/track changed); simulate it again with --cache DIR --force")
+    frames = frames if frames is not None else args.frames
+    out = args.out or f"out/{Path(m.get('preset') or cache.name).stem}.mp4"
+    w, h = args.size if args.size else (None, None)
+    if args.workers is None:
+        from .run.cache import render_from_cache
+
+        n = render_from_cache(cache, out, frames=frames, width=w, height=h, arch=args.arch)
+    else:
+        from .run.cluster import render_from_cache_ray
+
+        n = render_from_cache_ray(cache, out, args.workers, frames=frames, width=w, height=h, arch=args.arch,
+                                  address=args.ray_address)
+    print(f"wrote {n} frames to {out}", file=sys.stderr)
+    return 0
+
+
+def _render_on_workers(args) -> int:
+    """render PRESET --workers N: simulate into the cache (--cache, default beside the output), then
+    render its frames on the workers."""
+    for n in ("export", "still", "still_at", "still_size", "contact_sheet"):
+        if getattr(args, n, None) not in (None, False):
+            return _fail(f"--{n.replace('_', '-')} is not supported with --workers (render without it)")
+    scene = load_preset(args.preset)
+    from .run.cache import simulate_to_cache
+    from .run.pipeline import render_settings
+
+    fps = args.fps or render_settings(scene).fps
+    if args.frames is not None:
+        frames = args.frames
+    else:
+        seconds = args.seconds if args.seconds is not None else (scene.output.seconds if scene.output else 10.0)
+        frames = max(1, int(round(seconds * fps)))
+    out = args.out or (scene.output.path if scene.output and scene.output.path else f"out/{Path(args.preset).stem}.mp4")
+    if args.out is None:
+        args.out = out
+    cache = Path(args.cache) if args.cache else Path(out).with_name(Path(out).stem + ".cache")
+    health = _health(scene)
+    try:
+        simulate_to_cache(scene, args.preset, cache, frames, fps, arch=args.arch, health=health, strict=args.strict)
+    finally:
+        print(health.summary(), file=sys.stderr)
+    args.fps = None  # the cache's
+    return _render_from_cache(args, cache=cache, frames=frames)
+
+
+def cmd_sweep(args) -> int:
+    bad = _cluster_args(args)
+    if bad is not None:
+        return bad
+    from .run.sweep import parse_sets, run_sweep
+
+    scene = load_preset(args.preset)  # the preset itself must load before any variant is tried
+    axes = parse_sets(args.set)
+    return run_sweep(args.preset, scene, axes, out=args.out, frames=args.frames, seconds=args.seconds,
+                     size=args.size, fps=args.fps, arch=args.arch, workers=args.workers, address=args.ray_address,
+                     strict=args.strict)
 
 
 def cmd_live(args) -> int:
@@ -153,6 +276,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seconds", type=float, default=None, help="simulated seconds (default: output.seconds or 2)")
     s.add_argument("--fps", type=float, default=None, help="frames per simulated second (default: render.fps or 30)")
     s.add_argument("--out", default="out/frames", help="output directory (default: out/frames)")
+    s.add_argument("--cache", default=None, metavar="DIR",
+                   help="write a frame cache instead (docs/cache.md): per output frame what the renderer needs, "
+                        "for `render --from-cache DIR`; an interrupted run resumes where it stopped")
+    s.add_argument("--frames", type=int, default=None, help="with --cache: number of frames (default: seconds x fps)")
+    s.add_argument("--force", action="store_true", help="with --cache: overwrite a cache made from another preset/options")
     s.add_argument("--format", choices=("npz", "ply"), default="npz", help="frame file format")
     s.add_argument("--arch", choices=ARCH_CHOICES, default="auto")
     s.add_argument("--strict", action="store_true",
@@ -161,7 +289,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_simulate)
 
     r = sub.add_parser("render", help="render a preset offline to MP4 (H.264) or a PNG sequence")
-    r.add_argument("preset", help="preset TOML file")
+    r.add_argument("preset", nargs="?", default=None, help="preset TOML file (with --from-cache: optional, checked against the cache)")
+    r.add_argument("--from-cache", default=None, metavar="DIR",
+                   help="render the frames of a cache made by `simulate PRESET --cache DIR` (no simulation)")
+    r.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="render on N Ray workers (pip install \"ferro-art[cluster]\"), a local Ray unless --ray-address; "
+                        "without --from-cache the preset is simulated into --cache first")
+    r.add_argument("--ray-address", default=None, metavar="ADDR", help="join this Ray cluster (e.g. auto, HOST:6379); docs/cluster.md")
+    r.add_argument("--cache", default=None, metavar="DIR", help="with --workers: the frame cache to simulate into "
+                   "(default: OUT.cache beside the output; a rerun resumes it)")
     r.add_argument("--out", default=None, help="output .mp4/.ts/.mkv file, or a folder (or .png) for PNG frames "
                    "(default: output.path, else out/PRESET.mp4)")
     g = r.add_mutually_exclusive_group()
@@ -213,6 +349,23 @@ def build_parser() -> argparse.ArgumentParser:
                     help="channels of --audio-in, interleaved for stdin; mixed down to mono (default: 1)")
     lv.add_argument("--arch", choices=ARCH_CHOICES, default="auto")
     lv.set_defaults(func=cmd_live)
+
+    sw = sub.add_parser("sweep", help="render every combination of preset values (--set KEY=v1,v2,...), here or on Ray")
+    sw.add_argument("preset", help="preset TOML file")
+    sw.add_argument("--set", action="append", required=True, metavar="KEY=V1,V2,...",
+                    help="a preset key (e.g. magnets[0].strength, render.fps, material.viscosity) and its values; "
+                         "repeat for more keys: every combination is one job")
+    sw.add_argument("--out", default="out/sweep", help="folder for the videos and summary.csv / summary.md (default: out/sweep)")
+    g = sw.add_mutually_exclusive_group()
+    g.add_argument("--frames", type=int, default=None, help="frames per job")
+    g.add_argument("--seconds", type=float, default=None, help="seconds per job (default: output.seconds, else 10)")
+    sw.add_argument("--size", type=_size, default=None, help="frame size WxH (default: the preset's)")
+    sw.add_argument("--fps", type=float, default=None, help="frames per second (default: render.fps)")
+    sw.add_argument("--workers", type=int, default=None, metavar="N", help="run the jobs on Ray, N at a time on this machine (default: one after another here)")
+    sw.add_argument("--ray-address", default=None, metavar="ADDR", help="join this Ray cluster (docs/cluster.md)")
+    sw.add_argument("--arch", choices=ARCH_CHOICES, default="auto")
+    sw.add_argument("--strict", action="store_true", help="a health warning stops that job (exit 3 for the sweep)")
+    sw.set_defaults(func=cmd_sweep)
 
     _add_report_parsers(sub)
     return p

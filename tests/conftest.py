@@ -101,3 +101,58 @@ def taichi_cpu(request):
         yield arch
     finally:
         mp.undo()
+
+
+# ---- a small cached clip (tests/test_cache.py, tests/test_cluster.py) --------------------------------
+CLIP_FRAMES, CLIP_FPS = 8, 24.0
+
+
+def clip_scene_dict(audio_file):
+    """Six hundred particles over a dipole whose strength follows a pulsed tone (audio-reactive, so
+    the cached magnet states carry the track), spikes on within the clip (fast time constant)."""
+    return {
+        "version": 1,
+        "container": {"size": [0.03, 0.03, 0.03]},
+        "fluid": [{"min": [0, 0, 0], "max": [0.03, 0.03, 0.006]}],
+        "particles": {"spacing": 0.003},
+        "magnets": [{"type": "dipole", "position": [0.015, 0.015, -0.006], "strength": 0.3}],
+        "magnetization": {"method": "external"},
+        "spikes": {"time_constant": 0.05},
+        "render": {"width": 96, "height": 64, "fps": CLIP_FPS, "grid": 32},
+        "inputs": {"audio": {"file": str(audio_file), "feature": "envelope", "magnet": 0, "target": "strength",
+                             "min": 0.3, "max": 1.0}},
+    }
+
+
+def write_tone(path, seconds=1.0, rate=22050):
+    """A 220 Hz tone pulsed on and off every 0.125 s (16-bit mono WAV)."""
+    import wave
+
+    import numpy as np
+
+    t = np.arange(int(rate * seconds)) / rate
+    tone = (0.5 * np.sin(2 * np.pi * 220 * t) * (t % 0.25 < 0.125)).astype(np.float32)
+    with wave.open(str(path), "wb") as w:
+        w.setnchannels(1), w.setsampwidth(2), w.setframerate(rate)
+        w.writeframes((tone * 32767).astype("<i2").tobytes())
+
+
+@pytest.fixture(scope="session")
+def cached_clip(tmp_path_factory, taichi_cpu):
+    """(preset path, cache dir, reference PNG folder): the clip simulated into a frame cache, and the
+    same clip rendered by the single-process `render` (run/offline.render_to_video) to PNGs."""
+    from ferro_art.run.cache import simulate_to_cache
+    from ferro_art.run.offline import render_to_video
+    from ferro_art.scene import load_preset
+    from ferro_art.scene.paper import to_toml
+
+    d = tmp_path_factory.mktemp("clip")
+    write_tone(d / "tone.wav")
+    preset = d / "clip.toml"
+    preset.write_text(to_toml(clip_scene_dict(d / "tone.wav")))
+    scene = load_preset(preset)
+    ref = d / "reference"
+    render_to_video(scene, str(ref), CLIP_FRAMES, CLIP_FPS, arch="cpu", progress=False, health=False)
+    cache = d / "cache"
+    simulate_to_cache(scene, preset, cache, CLIP_FRAMES, CLIP_FPS, arch="cpu", progress=False, health=False)
+    return preset, cache, ref

@@ -52,7 +52,7 @@ def test_the_stored_spike_state_is_what_makes_the_frame(cached_clip):
     assert not np.array_equal(w.render_arrays(mixed), _png(ref, CLIP_FRAMES - 1))
 
 
-def _krylov_scene(tmp_path):
+def _krylov_scene(tmp_path, method="krylov"):
     d = {
         "version": 1,
         "container": {"size": [0.03, 0.03, 0.03]},
@@ -60,7 +60,7 @@ def _krylov_scene(tmp_path):
         "particles": {"spacing": 0.003},
         "magnets": [{"type": "dipole", "position": [0.015, 0.015, -0.006], "strength": 0.6}],
         # the all-pairs solve every 3rd step, warm-started: the snapshot must carry the solver's state
-        "magnetization": {"method": "krylov", "every": 3},
+        "magnetization": {"method": method, "every": 3},
         "spikes": {"time_constant": 0.05},
         "render": {"width": 96, "height": 64, "fps": 24.0, "grid": 32},
     }
@@ -118,7 +118,7 @@ def test_cli_refuses_a_cache_of_another_preset(cached_clip, tmp_path, capsys):
 
 
 def test_cli_force_overwrites_and_render_from_cache_writes_the_mp4(tmp_path, capsys):
-    f = _krylov_scene(tmp_path)
+    f = _krylov_scene(tmp_path, method="external")  # the applied field only: the cheapest magnetics
     cache = tmp_path / "c"
     assert main(["simulate", str(f), "--cache", str(cache), "--frames", "2", "--arch", "cpu"]) == 0
     h1 = read_manifest(cache)["preset_hash"]

@@ -91,6 +91,8 @@ class RayFrameRenderer:
             opts.update(num_gpus=1)  # one actor per GPU
         self._cls = ray.remote(**opts)(_Actor)
         self.actors = [self._new() for _ in range(self.workers)]
+        # each actor's pid, asked for now: a call made later would queue behind its batches
+        self._pids = ray.get([a.ready.remote() for a in self.actors])
         self.restarts = 0  # actors replaced after dying
         self.rerun_frames = 0  # frames rendered again because their actor died
 
@@ -98,12 +100,13 @@ class RayFrameRenderer:
         return self._cls.remote(self.manifest, self.width, self.height, self.arch, self.threads)
 
     def pids(self):
-        """Process ids of the live actors (tests kill one)."""
-        return self.ray.get([a.ready.remote() for a in self.actors])
+        """Process ids of the actors as started (a replacement's is asked for when it starts)."""
+        return list(self._pids)
 
-    def run(self, cache, frames, write, on_frame=None, bar=None):
+    def run(self, cache, frames, write, on_frame=None, bar=None, on_start=None):
         """Render frames 0..frames-1 of ``cache``; ``write(img)`` gets them in frame order.
-        ``on_frame(k, img, self)`` after each write. Returns the frames written."""
+        ``on_start(self)`` once the first batches are handed out, ``on_frame(k, img, self)`` after
+        each write (tests kill a worker there). Returns the frames written."""
         from ray.exceptions import RayActorError
 
         ray = self.ray
@@ -127,6 +130,8 @@ class RayFrameRenderer:
                     submit(i)
 
         fill()
+        if on_start is not None:
+            on_start(self)
         while nxt < frames:
             if not pending:
                 raise RuntimeError("no frame in flight, yet frames are missing")  # a bug, never input
@@ -153,6 +158,7 @@ class RayFrameRenderer:
                 print(f"render: worker {i} died; {sum(len(bb) for bb in lost)} frames go to a new worker",
                       file=sys.stderr, flush=True)
                 self.actors[i] = self._new()
+                self._pids[i] = None
             while nxt in done:
                 img = done.pop(nxt)
                 write(img)
@@ -173,7 +179,7 @@ class RayFrameRenderer:
 
 
 def render_from_cache_ray(cache, out, workers, frames=None, width=None, height=None, arch="auto",
-                          address=None, progress=True, on_frame=None, batch=2, threads=None) -> int:
+                          address=None, progress=True, on_frame=None, batch=2, threads=None, on_start=None) -> int:
     """:func:`cache.render_from_cache` on ``workers`` Ray actors (a local Ray unless ``address``)."""
     cache = Path(cache)
     manifest = read_manifest(cache)
@@ -191,7 +197,7 @@ def render_from_cache_ray(cache, out, workers, frames=None, width=None, height=N
         cfg = render_settings(cache_scene(manifest), width, height, manifest["fps"])
         write, close, _ = open_sink(out, cfg.width, cfg.height, manifest["fps"], n, manifest)
         t0 = time.perf_counter()
-        written = pool.run(cache, n, write, on_frame=on_frame, bar=bar)
+        written = pool.run(cache, n, write, on_frame=on_frame, bar=bar, on_start=on_start)
         pool.wall_s = time.perf_counter() - t0
     finally:
         if close is not None:

@@ -14,6 +14,8 @@ import pytest
 
 from conftest import CLIP_FRAMES
 from ferro_art.cli import main
+from ferro_art.io.sinks import probe
+from ferro_art.run.cache import open_sink, read_manifest
 
 ray = pytest.importorskip("ray", reason='the cluster extra: pip install "ferro-art[cluster]"')
 
@@ -31,18 +33,37 @@ def test_workers_render_the_same_frames_and_a_killed_worker_is_replaced(cached_c
         os.kill(pid, signal.SIGKILL)
         killed.append(pool)
 
-    out = tmp_path / "ray"
+    out = tmp_path / "ray.mp4"
     n = render_from_cache_ray(cache, out, 2, progress=False, on_start=on_start, batch=2)
     assert n == CLIP_FRAMES and killed
     pool = killed[0]
     assert pool.restarts == 1 and pool.rerun_frames == 4, (pool.restarts, pool.rerun_frames)
     assert not ray.is_initialized()  # the local Ray started for the render is shut down
-    names = sorted(p.name for p in out.iterdir())
-    assert names == [f"frame_{k:05d}.png" for k in range(CLIP_FRAMES)]
+    # the reference: the single-process render's frames (PNG) through the same sink, track included
+    m = read_manifest(cache)
+    ref_mp4 = tmp_path / "ref.mp4"
+    write, close, _ = open_sink(ref_mp4, 96, 64, m["fps"], CLIP_FRAMES, m)
     for k in range(CLIP_FRAMES):
-        a, b = iio.imread(out / f"frame_{k:05d}.png"), iio.imread(ref / f"frame_{k:05d}.png")
+        write(iio.imread(ref / f"frame_{k:05d}.png"))
+    close()
+    got, want = _decoded(out), _decoded(ref_mp4)
+    assert len(got) == len(want) == CLIP_FRAMES
+    for k, (a, b) in enumerate(zip(got, want)):
+        # the same input frames in the same order give the same decoded pixels (x264 is
+        # deterministic); a frame out of order or from another state would not
         assert np.array_equal(a, b), f"frame {k}: {(a != b).sum()} values differ"
+    info = probe(str(out))
+    assert info["audio"], info  # the track is muxed in, cut to the clip
+    assert abs(info["duration"] - CLIP_FRAMES / m["fps"]) < 0.12, info["duration"]
 
+
+def _decoded(path):
+    import imageio_ffmpeg
+
+    gen = imageio_ffmpeg.read_frames(str(path))
+    meta = next(gen)
+    w, h = meta["size"]
+    return [np.frombuffer(f, np.uint8).reshape(h, w, 3) for f in gen]
 
 def test_workers_without_ray_exit_2_with_the_install_line(cached_clip, monkeypatch, capsys, tmp_path):
     preset, cache, _ = cached_clip

@@ -166,7 +166,6 @@ def room(d):
 def environment(d, key):
     """Radiance seen along unit direction d: the room and its soft-boxes (key towards ``key``)."""
     fill = ti.Vector([-key[0], -key[1], 0.45]).normalized(1e-12)
-    top = ti.Vector([0.0, 0.0, 1.0])
     c = room(d)
     c += ti.Vector([1.0, 0.98, 0.95]) * (KEY_RADIANCE * softbox(d, key, 0.42, 0.28))
     c += ti.Vector([0.88, 0.92, 1.0]) * (FILL_RADIANCE * softbox(d, fill, 0.75, 0.12))

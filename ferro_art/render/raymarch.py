@@ -23,9 +23,10 @@ box adds a faint reflection and bright edges, the filmic curve (a table, ``studi
 tones the frame.
 
 Cost on the default still (640 x 360, AA; benchmarks/bench_render.py --still, this project's
-2-core CPU): 2.0-2.6x faster than before these shortcuts in an interleaved A/B (median frame
-156-188 ms against 341-499), and closer to a 6x finer march step than before (624 pixels
-differ by more than 8 levels, 905 before).
+2-core CPU): the march is 0.76 and the whole frame 0.70 of the session-11 code's in a one-process
+A/B (98 against 141 ms; unloaded bench median 107 ms), after 2.0-2.6x from the shortcuts above
+before that; against a 6x finer march step 674 of 230,400 pixels differ by more than 8 levels
+(624 then, 905 before the shortcuts).
 
 Every frame's parameters are one typed record (``params.FrameParams``).
 """

@@ -11,8 +11,8 @@ Measured (2 CPU threads, ~40 s with the build): dh_sim 8.18 +- 0.18 mm against d
 1.00; 0.98 on one thread); the Mbar H term alone predicts 2.3 mm. Before the normal traction was in
 the Kelvin force (kelvin_force.py) the same scene settled at 4.2 mm against 11.9 (ratio 0.35): the
 SPH body force alone makes only the Mbar H part (4.8 mm predicted there, ratio 0.87). The traction
-is off by default (MagneticsStage.normal_traction: with it the SPH surface also goes Rosensweig-
-unstable above onset); this test turns it on.
+is off by default (the preset key magnetization.normal_traction: with it the SPH surface also goes
+Rosensweig-unstable above onset); the scene turns it on.
 """
 from pathlib import Path
 
@@ -41,7 +41,7 @@ TOL = 0.25
 @pytest.fixture(scope="module")
 def settled():
     sim = Simulation(str(SCENE), arch="cpu")
-    sim.magnetics.normal_traction = True  # the magnetic normal traction (off by default, kelvin_force.py)
+    assert sim.magnetics.normal_traction  # magnetization.normal_traction in the scene (off by default)
     # plain steps (no max_dt): a step shortened to end exactly on a sampling time can be tiny, and the
     # DFSPH warm start carried from a tiny step into a normal one bursts (measured: KE 1e-5 -> 3e-2 J)
     while sim.time < SETTLE:

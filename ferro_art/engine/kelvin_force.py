@@ -31,7 +31,7 @@ field would get a traction it should not have; the scenes here (a pool over a ma
 With the traction a level surface under a normal field is unstable above the Rosensweig onset Mc
 (docs/physics.md §7), as it should be: the SPH then grows its own surface waves there (presets/stress/
 chi_10.toml, M = 1.6 Mc at chi = 10: the pool no longer rests, 0.44 m/s after 60 steps). So it is
-off unless asked for (MagneticsStage.normal_traction; tests/test_mound.py turns it on).
+off unless the preset asks for it (magnetization.normal_traction; tests/data/mound.toml does).
 """
 import taichi as ti
 

@@ -42,10 +42,6 @@ class MagneticsStage:
     def __init__(self, sim):
         s = sim.scene
         self.sim = sim
-        # the free surface's magnetic normal traction (kelvin_force.py): the mound over a magnet follows
-        # the full ferrohydrodynamic Bernoulli balance with it (tests/test_mound.py), half of it at chi = 1
-        # without; with it the surface turns Rosensweig-unstable above Mc. Off unless set (no preset key yet)
-        self.normal_traction = False
         self.magnets = MagnetSet(max(1, len(s.magnets)))
         cap = sim.p.cap  # sized for the capacity: a scene with fewer particles reuses them
         self.h_ext = ti.Vector.field(3, ti.f32, cap)
@@ -61,6 +57,10 @@ class MagneticsStage:
         self.cfg = s.magnetization
         self.chi = float(s.material.susceptibility)
         self.a_max = float(self.cfg.kelvin_force_max) * 9.81
+        # the free surface's magnetic normal traction (kelvin_force.py): the mound over a magnet follows
+        # the full ferrohydrodynamic Bernoulli balance with it (tests/test_mound.py), half of it at chi = 1
+        # without; with it the surface turns Rosensweig-unstable above Mc. magnetization.normal_traction
+        self.normal_traction = bool(self.cfg.normal_traction)
         # the free surface's magnetic normal traction mu0 M_n^2 / 2, as the gauge term of kelvin_force.py
         # with the normal taken as "up" (against gravity; +z without gravity)
         g = [float(c) for c in s.solver.gravity]

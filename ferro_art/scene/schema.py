@@ -179,6 +179,11 @@ SCHEMA = Section(
                 "max_iter": Key("int", 50, "most iterations per solve", lo=1, hi=10_000),
                 "every": Key("int", 1, "re-solve every k-th step (warm start between)", lo=1, hi=1000),
                 "kelvin_force_max": Key("float", 200.0, "cap on Kelvin acceleration near the magnet, in g", lo=0.0, hi=1e6),
+                "normal_traction": Key(
+                    "bool", False,
+                    "add the free surface's magnetic normal traction mu0 Mn^2/2: the mound over a magnet then "
+                    "follows the full ferrohydrodynamic Bernoulli balance (without it only its Mbar H part); above Mc "
+                    "the SPH surface itself then grows Rosensweig waves (docs/physics.md 6.5)"),
             },
             "Magnetization solve and Kelvin force (used only when there are magnets).",
         ),

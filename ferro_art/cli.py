@@ -102,6 +102,21 @@ def _cluster_args(args):
     return None
 
 
+def _clip(args, scene):
+    """(fps, frames, output path) of a render: the flags, else the preset's [output], else 10 s
+    to out/PRESET.mp4."""
+    from .run.pipeline import render_settings
+
+    fps = args.fps or render_settings(scene).fps
+    if args.frames is not None:
+        frames = args.frames
+    else:
+        seconds = args.seconds if args.seconds is not None else (scene.output.seconds if scene.output else 10.0)
+        frames = max(1, int(round(seconds * fps)))
+    out = args.out or (scene.output.path if scene.output and scene.output.path else f"out/{Path(args.preset).stem}.mp4")
+    return fps, frames, out
+
+
 def cmd_render(args) -> int:
     bad = _cluster_args(args)
     if bad is not None:
@@ -116,15 +131,8 @@ def cmd_render(args) -> int:
         return _fail("--cache goes with --workers N (render PRESET --workers N simulates into it first)")
     scene = load_preset(args.preset)
     from .run.offline import render_to_video
-    from .run.pipeline import render_settings
 
-    fps = args.fps or render_settings(scene).fps
-    if args.frames is not None:
-        frames = args.frames
-    else:
-        seconds = args.seconds if args.seconds is not None else (scene.output.seconds if scene.output else 10.0)
-        frames = max(1, int(round(seconds * fps)))
-    out = args.out or (scene.output.path if scene.output and scene.output.path else f"out/{Path(args.preset).stem}.mp4")
+    fps, frames, out = _clip(args, scene)
     w, h = args.size if args.size else (None, None)
     health = _health(scene)
     try:
@@ -183,15 +191,8 @@ def _render_on_workers(args) -> int:
             return _fail(f"--{n.replace('_', '-')} is not supported with --workers (render without it)")
     scene = load_preset(args.preset)
     from .run.cache import simulate_to_cache
-    from .run.pipeline import render_settings
 
-    fps = args.fps or render_settings(scene).fps
-    if args.frames is not None:
-        frames = args.frames
-    else:
-        seconds = args.seconds if args.seconds is not None else (scene.output.seconds if scene.output else 10.0)
-        frames = max(1, int(round(seconds * fps)))
-    out = args.out or (scene.output.path if scene.output and scene.output.path else f"out/{Path(args.preset).stem}.mp4")
+    fps, frames, out = _clip(args, scene)
     if args.out is None:
         args.out = out
     cache = Path(args.cache) if args.cache else Path(out).with_name(Path(out).stem + ".cache")

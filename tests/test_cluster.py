@@ -99,3 +99,30 @@ def test_sweep_refuses_a_bad_key_before_running_anything(cached_clip, tmp_path, 
     assert main(["sweep", str(preset), "--set", "magnets[3].strength=1", "--out", str(out)]) == 2
     assert "out of range" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_stability_report_runs_its_cases_on_workers(tmp_path, capsys):
+    # the reports' many runs go through the sweeps' path (run.cluster.map_jobs): each case a Ray
+    # job in a fresh process, the table in name order as from the sequential run
+    # (tests/test_stability.py runs the same two cases in this process)
+    import argparse
+    import shutil
+    from pathlib import Path
+
+    from ferro_art.report import stability
+
+    stress = Path(__file__).resolve().parents[1] / "presets" / "stress"
+    d = tmp_path / "cases"
+    d.mkdir()
+    for name in ("one_particle", "max_dt_x1000_refused"):
+        shutil.copy(stress / f"{name}.toml", d)
+    ns = argparse.Namespace(preset_dir=str(d), out=str(tmp_path / "out"), steps=5, quick=False, arch="cpu",
+                            workers=2, ray_address=None)
+    assert stability.run(ns) == 0
+    rows = list(csv.DictReader(open(tmp_path / "out" / "stability.csv")))
+    assert [(r["case"], r["status"], r["steps"]) for r in rows] == [
+        ("max_dt_x1000_refused", "refused", "0"), ("one_particle", "ok", "5")]
+    assert not ray.is_initialized()  # the local Ray started for the report is shut down
+    ns.workers = 0
+    assert stability.run(ns) == 2
+    assert "--workers must be at least 1" in capsys.readouterr().err

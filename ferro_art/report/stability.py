@@ -232,12 +232,29 @@ def run_case(source, steps=DEFAULT_STEPS, arch="cpu", name=None, reuse=False) ->
     return res
 
 
-def run_all(preset_dir=DEFAULT_DIR, steps=DEFAULT_STEPS, arch="cpu", progress=None):
+def _case_job(job) -> CaseResult:
+    """One case as a job of run.cluster.map_jobs (a module function: Ray pickles it by name)."""
+    path, steps, arch = job
+    return run_case(path, steps=steps, arch=arch)
+
+
+def run_all(preset_dir=DEFAULT_DIR, steps=DEFAULT_STEPS, arch="cpu", progress=None, workers=None, address=None):
+    """Every case of the folder, in name order. ``workers``: run them as that many Ray jobs at once
+    (each in a fresh process; ``address`` joins a cluster), through run.cluster.map_jobs like the
+    sweeps; None: one after another in this process."""
     paths = sorted(Path(preset_dir).glob("*.toml"))
-    out = []
-    for p in paths:
-        r = run_case(p, steps=steps, arch=arch)
-        out.append(r)
+    jobs = [(str(p), steps, arch) for p in paths]
+    out = [None] * len(jobs)
+    if workers:
+        from ..run.cluster import map_jobs
+
+        results = map_jobs(_case_job, jobs, workers=workers, address=address)
+    else:
+        results = ((i, _case_job(job)) for i, job in enumerate(jobs))  # exceptions propagate, as before
+    for i, r in results:
+        if isinstance(r, Exception):
+            raise r
+        out[i] = r
         if progress:
             progress(r)
     return out
@@ -310,6 +327,9 @@ def add_arguments(parser):
     parser.add_argument("--out", default="docs/stability", help="where stability.csv and stability.md go")
     parser.add_argument("--steps", type=int, default=None, help=f"steps per case (default {DEFAULT_STEPS})")
     parser.add_argument("--quick", action="store_true", help=f"{QUICK_STEPS} steps per case")
+    parser.add_argument("--workers", type=int, default=None, metavar="N",
+                        help='run the cases as N Ray jobs at once (pip install "ferro-art[cluster]")')
+    parser.add_argument("--ray-address", default=None, help="join this Ray cluster (default: a local Ray)")
 
 
 def run(args) -> int:
@@ -322,10 +342,23 @@ def run(args) -> int:
     if not Path(args.preset_dir).is_dir():
         print(f"stability: preset folder not found: {args.preset_dir}", file=sys.stderr)
         return 2
+    workers = getattr(args, "workers", None)
+    if workers is not None:
+        from ..run.cluster import ClusterError, require_ray
+
+        if workers < 1:
+            print(f"stability: --workers must be at least 1, got {workers}", file=sys.stderr)
+            return 2
+        try:
+            require_ray()
+        except ClusterError as e:
+            print(f"stability: {e}", file=sys.stderr)
+            return 2
     arch = backend.init(getattr(args, "arch", "auto"))
     print(f"stability: {args.preset_dir}, {steps} steps per case, arch {arch}", flush=True)
     results = run_all(args.preset_dir, steps, arch, progress=lambda r: print(
-        f"  {r.case}: {r.status} ({r.steps} steps, {r.wall_s:.1f} s) {r.reason}", flush=True))
+        f"  {r.case}: {r.status} ({r.steps} steps, {r.wall_s:.1f} s) {r.reason}", flush=True),
+        workers=workers, address=getattr(args, "ray_address", None))
     print(format_table(results))
     parts = ["ferro-art report stability", args.preset_dir, "--out", args.out]
     if args.steps:

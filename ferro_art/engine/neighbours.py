@@ -84,18 +84,23 @@ class NeighbourGrid:
             xi = x[i]
             ci = self.cell_coord(xi)
             cnt = 0
-            for off in ti.grouped(ti.ndrange((-1, 2), (-1, 2), (-1, 2))):
-                cc = ci + off
-                if 0 <= cc[0] < self.dims[0] and 0 <= cc[1] < self.dims[1] and 0 <= cc[2] < self.dims[2]:
-                    c = self.cell_index(cc)
-                    for k in range(self.cell_start[c], self.cell_start[c + 1]):
-                        j = self.sorted[k]
-                        if j != i and (xi - self.x_sorted[k]).norm_sqr() < h2:
-                            if cnt < MAX_NEIGHBOURS:
-                                self.nb[i, cnt] = j
-                                cnt += 1
-                            else:
-                                self.overflow[None] += 1
+            # three plain nested loops over the 27 cells, not ti.grouped(ti.ndrange(...)): on Vulkan
+            # (SPIR-V) a range-for nested in a grouped ndrange kept ~1/7 of the neighbours (issue 20;
+            # taichi-dev/taichi#8438 reports the same pattern on CUDA). Same order as before: x, y, z.
+            for d0 in range(-1, 2):
+                for d1 in range(-1, 2):
+                    for d2 in range(-1, 2):
+                        cc = ci + ti.Vector([d0, d1, d2])
+                        if 0 <= cc[0] < self.dims[0] and 0 <= cc[1] < self.dims[1] and 0 <= cc[2] < self.dims[2]:
+                            c = self.cell_index(cc)
+                            for k in range(self.cell_start[c], self.cell_start[c + 1]):
+                                j = self.sorted[k]
+                                if j != i and (xi - self.x_sorted[k]).norm_sqr() < h2:
+                                    if cnt < MAX_NEIGHBOURS:
+                                        self.nb[i, cnt] = j
+                                        cnt += 1
+                                    else:
+                                        self.overflow[None] += 1
             self.nb_count[i] = cnt
 
     def build(self, x, n_fluid: int):

@@ -28,6 +28,7 @@ from .integrate import clear_and_gravity, drift
 from .particles import Particles
 from .timestep import choose_dt, max_speed_and_acceleration
 
+PERTURB_ENV = "FERRO_ART_PERTURB"  # spacings; see fluid_positions
 SUPPORT = 2.0  # support radius h in particle spacings (kernels.py explains why not the paper's 1.3)
 
 
@@ -48,6 +49,12 @@ def fluid_positions(scene) -> np.ndarray:
     if scene.particles.jitter > 0:
         rng = np.random.default_rng(scene.seed)
         x = x + rng.uniform(-1, 1, x.shape) * scene.particles.jitter * dx
+    perturb = float(os.environ.get(PERTURB_ENV, "0") or 0)
+    if perturb > 0:
+        # a robustness study, not physics: nudge every start by `perturb` spacings with a generator of
+        # its own, so that a test which pins one machine's trajectory (float32 rounding differs from
+        # one CPU to the next) fails here too (issue 20, item 0; tests/README.md)
+        x = x + np.random.default_rng(20).uniform(-1, 1, x.shape) * perturb * dx
     size = np.asarray(scene.container.size)
     return np.clip(x, 0.25 * dx, size - 0.25 * dx).astype(np.float32)
 

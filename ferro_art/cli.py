@@ -12,7 +12,7 @@ from pathlib import Path
 from . import __version__
 from .scene import PresetError, load_preset
 
-ARCH_CHOICES = ("auto", "cuda", "cpu")
+ARCH_CHOICES = ("auto", "cuda", "metal", "vulkan", "cpu")  # engine/backend.py ARCHES (not imported here: it imports taichi)
 
 
 def _fail(msg: str, code: int = 2):

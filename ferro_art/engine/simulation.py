@@ -12,6 +12,7 @@ imported and compiled only when the scene has magnets.
 """
 
 import math
+import os
 import time as _time
 from dataclasses import dataclass
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 ARCH_ENV = "FERRO_ART_TEST_ARCH"
-ARCH_CHOICES = ("cpu", "cuda")
+ARCH_CHOICES = ("cpu", "cuda", "vulkan", "metal")
 
 # node ids (relative to the repository root) that only make sense when the session runs on the CPU
 CPU_SESSION_ONLY = {
@@ -45,6 +45,8 @@ def pytest_configure(config):
     arch = session_arch(config)
     os.environ[ARCH_ENV] = arch  # subprocesses and later readers see the same choice
     config.addinivalue_line("markers", "cpu_session_only: needs a session whose Taichi runs on the CPU")
+    config.addinivalue_line("markers", "gpu: small scenes that also run on a GPU backend: the CI's --arch vulkan "
+                                       "subset (`pytest --arch vulkan -m gpu`; tests/README.md)")
 
 
 def pytest_report_header(config):

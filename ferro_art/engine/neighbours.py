@@ -46,6 +46,7 @@ class NeighbourGrid:
     def _count(self, x: ti.template(), m: ti.i32):
         for c in range(self.n_cells):
             self.cell_count[c] = 0
+        self.overflow[None] = 0  # this build's dropped neighbours
         for i in range(m):
             c = self.cell_index(self.cell_coord(x[i]))
             self.cell_of[i] = c
@@ -84,9 +85,11 @@ class NeighbourGrid:
             xi = x[i]
             ci = self.cell_coord(xi)
             cnt = 0
-            # three plain nested loops over the 27 cells, not ti.grouped(ti.ndrange(...)): on Vulkan
-            # (SPIR-V) a range-for nested in a grouped ndrange kept ~1/7 of the neighbours (issue 20;
-            # taichi-dev/taichi#8438 reports the same pattern on CUDA). Same order as before: x, y, z.
+            # Written for SPIR-V as much as for the CPU (issue 20): on Vulkan (lavapipe) a range-for
+            # nested in a grouped ndrange, and an `else: overflow += 1` beside the store, each kept
+            # ~1/20-1/7 of the neighbours. So: three plain offset loops (x, y, z: the same order as
+            # before), every neighbour counted, stored while there is room, the overflow added
+            # once after the loops.
             for d0 in range(-1, 2):
                 for d1 in range(-1, 2):
                     for d2 in range(-1, 2):
@@ -96,12 +99,13 @@ class NeighbourGrid:
                             for k in range(self.cell_start[c], self.cell_start[c + 1]):
                                 j = self.sorted[k]
                                 if j != i and (xi - self.x_sorted[k]).norm_sqr() < h2:
-                                    if cnt < MAX_NEIGHBOURS:
-                                        self.nb[i, cnt] = j
-                                        cnt += 1
-                                    else:
-                                        self.overflow[None] += 1
-            self.nb_count[i] = cnt
+                                    self.nb[i, ti.min(cnt, MAX_NEIGHBOURS - 1)] = j
+                                    cnt += 1
+            if cnt > MAX_NEIGHBOURS:
+                self.overflow[None] += cnt - MAX_NEIGHBOURS
+                # the last slot was overwritten by the later ones: keep the list's first MAX - 1 and the
+                # last found (a truncated list is already wrong; it is counted, and issue 22 reports it)
+            self.nb_count[i] = ti.min(cnt, MAX_NEIGHBOURS)
 
     def build(self, x, n_fluid: int):
         """Rebuild the grid over the fluid x[0:n_fluid] and its neighbour lists."""

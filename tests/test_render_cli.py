@@ -143,7 +143,9 @@ def test_usd_export_reads_back_closed_with_the_magnets(tmp_path):
     assert np.all(lo >= 0.0) and np.all(hi <= 0.03 + 1e-7)
     assert np.mean(np.all((x >= lo - s) & (x <= hi + s), axis=1)) > 0.99
     assert np.all(lo >= x.min(0) - 1.5 * s) and np.all(hi[:2] <= x.max(0)[:2] + 1.5 * s)
-    assert x.max(0)[2] < hi[2] < x.max(0)[2] + 0.012
+    # upwards: above the bulk (99 % of the centres; a droplet of spray may fly higher than the
+    # mesh, as one did at 17.1 mm over a 14.3 mm top on another CPU), within 12 mm of the highest
+    assert np.quantile(x[:, 2], 0.99) < hi[2] < x.max(0)[2] + 0.012
     # the spikes are in it: it stands above the same frame's OBJ, the surface without spikes
     # (measured: 15.2 mm against 12.8)
     obj = (tmp_path / "u_export" / "surface_00005.obj").read_text().splitlines()

@@ -4,9 +4,20 @@ import time
 
 
 class Progress:
-    def __init__(self, total: int, label: str = "", stream=None, min_interval: float = 0.2):
+    def __init__(self, total: int, label: str = "", stream=None, min_interval: float = 0.2, arch: str | None = None):
+        """``arch``: "vulkan (llvmpipe ...)", by default what engine.backend.describe() says once Taichi
+        runs: written once on a line of its own, its first word in the bar's label (which backend runs
+        is the first thing to know of a slow render)."""
         self.total, self.label = max(total, 1), label
         self.stream = stream or sys.stderr
+        if arch is None:
+            from .engine import backend
+
+            arch = backend.describe() if backend.current() else ""
+        if arch:
+            self.label = f"{label} on {arch.split()[0]}" if label else arch.split()[0]
+            self.stream.write(f"{label or 'run'}: Taichi arch {arch}\n")
+            self.stream.flush()
         self.t0 = time.monotonic()
         self.last = 0.0
         self.min_interval = min_interval

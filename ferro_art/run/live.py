@@ -491,8 +491,12 @@ class LiveLoop:
 
     def _stats_skeleton(self) -> dict:
         """Every key of the stats, valid before the first frame (state "compiling")."""
+        from ..engine import backend
+
         return {
             "state": self.state,
+            "arch": backend.current() or self.arch,  # the arch Taichi runs on, and its device
+            "device": backend.device(),
             "frame": 0,
             "fps": 0.0,
             "target_fps": self.fps,
@@ -579,7 +583,7 @@ class LiveLoop:
         if not quiet:
             ms = st["ms"]
             print(
-                f"live: frame {st['frame']} {st['fps']:.1f} fps (target {st['target_fps']:g}) dropped {st['dropped']} "
+                f"live [{st['arch']}]: frame {st['frame']} {st['fps']:.1f} fps (target {st['target_fps']:g}) dropped {st['dropped']} "
                 f"realtime {st['realtime']:.2f} "
                 f"frame {ms.get('frame', 0):.0f} ms (sim {sum(v for k, v in ms.items() if k.startswith('sim.')):.0f}, "
                 f"render {sum(v for k, v in ms.items() if k.startswith('render.')):.0f}) "

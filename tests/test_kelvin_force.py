@@ -13,6 +13,8 @@ from ferro_art.engine.density import compute_density
 from ferro_art.engine.kelvin_force import add_kelvin_force
 from ferro_art.engine.simulation import Simulation
 
+pytestmark = pytest.mark.gpu  # small scenes: also in the --arch vulkan CI subset (tests/README.md)
+
 
 @pytest.fixture(scope="module")
 def pool_in_uniform_field():

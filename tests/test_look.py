@@ -18,6 +18,7 @@ from ferro_art.scene import load_preset, with_changes
 DATA = "tests/data/default_t9.npz"
 
 
+@pytest.mark.gpu
 def test_dielectric_closed_forms():
     # n = 1.5: 4 % at normal incidence (((n - 1) / (n + 1))^2), everything at grazing incidence
     assert studio.dielectric_f0(1.5) == pytest.approx(0.04)
@@ -36,6 +37,7 @@ def test_dielectric_closed_forms():
     assert studio.srgb_encode(v) == pytest.approx([0.0, 0.04045, 1.0], abs=1e-4)
 
 
+@pytest.mark.gpu
 def test_taichi_twins_match_numpy():
     x = np.concatenate([[0.0], np.geomspace(1e-4, 100.0, 63)]).astype(np.float32)
     c = np.linspace(0.0, 1.0, 64).astype(np.float32)

@@ -11,6 +11,8 @@ from ferro_art.engine import magnetization as mz
 from ferro_art.engine import magnets as mg
 from ferro_art.scene.animation import MagnetState
 
+pytestmark = pytest.mark.gpu  # small scenes: also in the --arch vulkan CI subset (tests/README.md)
+
 S = 1e-3  # particle spacing [m]
 V = S**3
 H0 = np.array([0.0, 0.0, 1.0e4])  # [A/m]

@@ -9,6 +9,8 @@ import pytest
 from ferro_art.engine import magnets as mg
 from ferro_art.scene.animation import MagnetState
 
+pytestmark = pytest.mark.gpu  # small scenes: also in the --arch vulkan CI subset (tests/README.md)
+
 
 def _shell_points(n, r_lo, r_hi, centre=(0, 0, 0), seed=0):
     """Random points at distance r_lo..r_hi from centre (away from the sources)."""

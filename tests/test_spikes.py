@@ -6,6 +6,8 @@ import pytest
 
 from ferro_art import spikes as sp
 
+pytestmark = pytest.mark.gpu  # small scenes: also in the --arch vulkan CI subset (tests/README.md)
+
 # docs/physics.md §7.2: water-based fluid rho 1200, sigma 0.025, chi 1 (air above)
 RHO, RHO_AIR, SIGMA, CHI, G = 1200.0, 1.2, 0.025, 1.0, 9.81
 

@@ -113,6 +113,7 @@ def worker(arch, out: Path, seconds: float):
                  spike_model(scene.material, scene.spikes, 9.81), particle_spacing=scene.particles.spacing)
     img = r.render_numpy(d["x"], d["h"], dt=10.0)  # spikes grown to their steady height
     np.save(out / "still.npy", np.asarray(img))
+    res.update(still_traced=int(r.last_traced), still_aa=int(r.last_aa_pixels))  # the sparse pass's and AA's counters
     (out / "result.json").write_text(json.dumps(res, indent=1))
 
 
@@ -141,6 +142,8 @@ def table(ref, other, dref: Path, doth: Path):
          f"{other['live_steps']} / {other.get('live_dt_ms', float('nan')):.2f}"),
         ("sphere chi=1: mean H_z / exact - 1", f"{ref['sphere_err']:+.4f}", f"{other['sphere_err']:+.4f}"),
         ("sphere: GMRES iterations", ref["sphere_iterations"], other["sphere_iterations"]),
+        ("still: centre rays traced; AA pixels", f"{ref['still_traced']}; {ref['still_aa']}",
+         f"{other['still_traced']}; {other['still_aa']}"),
         ("still 320x180: mean |diff| [grey levels]", "-", f"{diff.mean():.3f}"),
         ("still: max |diff|; pixels > 8 levels", "-", f"{diff.max():.0f}; {int((diff.max(-1) > 8).sum())} of {diff.shape[0] * diff.shape[1]}"),
     ]

@@ -14,11 +14,11 @@
 #    A carried wheel of a package the machine already has (rich, colorama, ...) is not installed.
 # 2. nvidia-smi (name, memory), and a CUDA start of Taichi through ferro_art's backend.
 # 3. bench_sph, bench_allpairs and bench_render at N = 40,960 on cuda (frames as PNG, no MP4).
-# 3b. benchmarks/arch_compare.py: the same small scenes on the CPU and the arch (neighbours, density,
-#    a still pool, the live preset, the demagnetized sphere, a rendered still), side by side.
 # 4. the engine, magnetization and renderer tests on --arch cuda ($FERRO_GPU_TESTS overrides; on
 #    vulkan/metal the `-m gpu` subset of tests/, as CI runs it), over
 #    $FERRO_TEST_WORKERS (default 4, 0: none) pytest-xdist processes where xdist is installed.
+# 4b. benchmarks/arch_compare.py: the same small scenes on the CPU and the arch (neighbours, density,
+#    a still pool, the live preset, the demagnetized sphere, a rendered still), side by side.
 # 5. the same benchmarks on the CPU, shorter, for a ratio (FERRO_CPU_REF=0 leaves them out).
 # 6. one table: stage, N, ms on cuda, ms on cpu, cpu/cuda.
 #
@@ -271,12 +271,6 @@ stage "bench_allpairs $ARCH" 45 "$LOG/check.log" "$PY" benchmarks/bench_allpairs
 stage "bench_render $ARCH" 75 "$LOG/check.log" "$PY" benchmarks/bench_render.py --arch "$ARCH" \
   --n "$N_RENDER" --res "$RES" --frames "$FRAMES" --png "$LOG/png" --tsv "$LOG/rows_main.tsv" || BENCH_FAILED=1
 
-# ---- 3b. correctness: the same small scenes on the CPU and on the arch under test ------------------
-if [ "$ARCH" != cpu ]; then
-  stage "arch_compare cpu,$ARCH" 150 "$LOG/compare.log" "$PY" benchmarks/arch_compare.py \
-    --arches "cpu,$ARCH" --seconds "${FERRO_COMPARE_SECONDS:-0.3}" --out "$LOG/compare" || BENCH_FAILED=1
-fi
-
 # ---- 4. tests on the arch under test ------------------------------------------------------------------
 # pytest-xdist where the machine has it (the GPU image does): test files spread over a few
 # processes, each with its own Taichi; kernel compilation, on the CPU, is most of the tests' time
@@ -290,6 +284,12 @@ stage "tests --arch $ARCH" "$CAP_TESTS" "$LOG/tests.log" "$PY" -m pytest -q -p n
   --arch "$ARCH" --maxfail=10 -rfEs --durations=10 $XDIST ${TEST_MARK:+-m "$TEST_MARK"} $TESTS
 TESTS_RC=$?
 [ -f "$LOG/tests.log" ] && echo "   pytest: $(tail -n 1 "$LOG/tests.log")"
+
+# ---- 4b. correctness: the same small scenes on the CPU and on the arch under test ------------------
+if [ "$ARCH" != cpu ]; then
+  stage "arch_compare cpu,$ARCH" 120 "$LOG/compare.log" "$PY" benchmarks/arch_compare.py \
+    --arches "cpu,$ARCH" --seconds "${FERRO_COMPARE_SECONDS:-0.3}" --out "$LOG/compare" || BENCH_FAILED=1
+fi
 
 # ---- 5. the same benchmarks on the CPU, for a ratio ---------------------------------------------------
 if [ "$CPU_REF" = 1 ]; then

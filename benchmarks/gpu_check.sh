@@ -55,6 +55,7 @@ esac
 
 START=$SECONDS
 BUDGET=${FERRO_CHECK_BUDGET:-450}
+CAP_SCALE=1
 RESERVE=10   # kept for the table at the end
 MIN_STAGE=15 # a stage with less time than this left is skipped
 LOG=${FERRO_CHECK_OUT:-${OUT:-$ROOT/out/gpu_check}}
@@ -82,6 +83,8 @@ elif [ -n "$ARCH_ARG" ] && [ "$ARCH_ARG" != cuda ]; then
   if [ "$ARCH" = vulkan ] && [ "$SOFT" = 1 ]; then
     N_SPH=4096 N_AP=4096 N_RENDER=4096 RES=320x180
     SPH_STEPS=5 AP_REPEATS=1 FRAMES=1
+    CAP_SCALE=4  # lavapipe runs ~7-20x slower than the CPU backend: every stage's cap x 4
+    BUDGET=${FERRO_CHECK_BUDGET:-1500}
   else
     N_SPH=40960 N_AP=40960 N_RENDER=40960 RES=1280x720
     SPH_STEPS=30 AP_REPEATS=3 FRAMES=3
@@ -112,7 +115,7 @@ STATUS=()
 # stage NAME CAP LOGFILE CMD...: CMD under `timeout`, output appended to LOGFILE; returns CMD's status
 # (124 on a timeout, 99 when skipped for lack of time)
 stage() {
-  local name=$1 cap=$2 log=$3; shift 3
+  local name=$1 cap=$(($2 * CAP_SCALE)) log=$3; shift 3
   local left=$((BUDGET - (SECONDS - START) - RESERVE))
   local t=$((cap < left ? cap : left))
   if ((t < MIN_STAGE)); then

@@ -2,7 +2,7 @@
 and an independent reader of the frames it streams.
 
     python benchmarks/bench_live.py [PRESET] [--steady 15] [--resets 100] [--switches 20] [--reloads 10]
-                                    [--burst 20000] [--quick]
+                                    [--burst 20000] [--quick] [--profile]
 
 The preset (default presets/live.toml) is copied with two variants into a temporary folder, the
 show: b (1.25x the fluid, within the preset's particles.capacity, and another magnet strength:
@@ -11,7 +11,11 @@ The live process streams raw RGB to its stdout (`--stream -`); this script reads
 and stamps each frame as it arrives, so fps and stalls are what a receiver sees. Phases:
 
 1. steady: OSC moves magnet 0 every 0.37 s -> delivered fps, input-to-frame latency, realtime
-   (simulated seconds per wall second, from /stats.json).
+   (simulated seconds per wall second, from /stats.json), and which limit set the steps' dt
+   (/stats.json's dt_limits, summed over the stats windows of the phase: max_dt, cfl,
+   acceleration, frame (the step shortened to land on the frame's end), ...).
+   --profile runs live with --profile: ms per stage of the simulation and of the renderer in the
+   printed ms (each stage then waits for its kernels, which costs time at every step).
 2. resets (/ferro/reset every 0.25 s), switches (/ferro/preset b, c, a in turn every 1 s), reloads (the
    playing preset's file rewritten with a new magnet strength every 1.5 s).
    -> the worst 3-second window against the steady rate, the longest frame gap after each kind
@@ -94,6 +98,7 @@ def main():
     ap.add_argument("--burst", type=int, default=20000)
     ap.add_argument("--quick", action="store_true", help="short phases (a smoke run)")
     ap.add_argument("--arch", default="auto")
+    ap.add_argument("--profile", action="store_true", help="run live with --profile (ms per stage, synchronised)")
     a = ap.parse_args()
     if a.quick:
         a.steady, a.resets, a.switches, a.reloads, a.burst = 5.0, 10, 4, 2, 2000
@@ -102,7 +107,7 @@ def main():
     stats_file = tmp / "stats.json"
     port = free_port()
     cmd = [sys.executable, "-m", "ferro_art.cli", "live", str(show_a), "--osc", f"127.0.0.1:{port}",
-           "--stream", "-", "--stats-file", str(stats_file), "--arch", a.arch]
+           "--stream", "-", "--stats-file", str(stats_file), "--arch", a.arch] + (["--profile"] if a.profile else [])
     t_launch = time.monotonic()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp, bufsize=0)
     err_lines = []
@@ -152,6 +157,7 @@ def main():
     rss_before = rss_mb(proc.pid)
     t0 = time.monotonic()
     lat, rt = [], []
+    windows = {}  # stats window (its last frame) -> its dt_limits: each window counted once
     k = 0
     while time.monotonic() - t0 < a.steady:
         c.send_message("/ferro/magnet/0/position", [0.3 + 0.4 * (k % 2), 0.5, 0.3])
@@ -162,6 +168,8 @@ def main():
             lat.append(st["latency_ms"])
         if st.get("realtime"):
             rt.append(st["realtime"])
+        if st.get("frame") and st.get("dt_limits") is not None:
+            windows[st["frame"]] = st["dt_limits"]
     t1 = time.monotonic()
     steady = [s for s in stamps if t0 <= s < t1]
     steady_fps = len(steady) / (t1 - t0)
@@ -172,6 +180,17 @@ def main():
           f"{sorted(lat)[int(0.9 * (len(lat) - 1))] if lat else float('nan'):.0f} ms; "
           f"dt {st.get('dt_ms')} ms ({st.get('dt_limit')}), steps/frame {st.get('sim_steps_per_frame')}; "
           f"ms {st.get('ms')}")
+    limits = {}
+    for w_limits in windows.values():
+        for name, n in w_limits.items():
+            limits[name] = limits.get(name, 0) + n
+    total = sum(limits.values())
+    print(f"realtime: median {statistics.median(rt) if rt else float('nan'):.3f}, min "
+          f"{min(rt, default=float('nan')):.3f}, max {max(rt, default=float('nan')):.3f} simulated s per wall s "
+          f"(clock {st.get('clock')})")
+    print(f"dt limits over {len(windows)} stats windows ({total} steps): " + (", ".join(
+        f"{name} {n} ({n / total * 100:.0f} %)" for name, n in sorted(limits.items(), key=lambda kv: -kv[1]))
+        if total else "none (no dt_limits in /stats.json)"))
 
     # 2. resets, switches, reloads
     t_stress0 = time.monotonic()

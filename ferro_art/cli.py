@@ -348,6 +348,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="sample rate of --audio-in (default: 48000)")
     lv.add_argument("--audio-channels", type=int, default=1, metavar="N",
                     help="channels of --audio-in, interleaved for stdin; mixed down to mono (default: 1)")
+    lv.add_argument("--profile", action="store_true",
+                    help="ms per stage of the simulation and the renderer in the stats (sim.*, render.*): each "
+                         "stage waits for its kernels (ti.sync), which costs time every step; without it the "
+                         "stats have the frame's, the simulation's and the render's wall ms only")
     lv.add_argument("--arch", choices=ARCH_CHOICES, default="auto")
     lv.set_defaults(func=cmd_live)
 

@@ -6,6 +6,11 @@ The simulation advances 1/fps of simulated time per frame, but spends at most it
 frame budget: when the CPU can not keep up, fewer substeps run (slow motion) rather than fewer
 frames. Sinks are non-blocking (latest frame wins, drops counted). Only what the scene and the
 flags ask for is started: no [inputs.osc] and no --osc -> no OSC server; no audio -> no decoder.
+
+Timing: the stats' ``ms`` has the frame's, the simulation's and the render's wall time (no
+synchronisation needed: the render ends with a read-back). ``--profile`` adds each stage of the
+simulation and of the renderer (``sim.*``, ``render.*``); that makes every stage wait for its
+kernels (``ti.sync``), which costs time at every step, so it is off unless asked for.
 """
 import collections
 import json
@@ -147,8 +152,11 @@ class Show:
 class LiveLoop:
     def __init__(self, preset_path, arch="auto", fps=None, osc=None, preview=None, stream=None, size=None,
                  frames=None, seconds=None, stats_file=None, render_scale=None, show=None,
-                 audio_in=None, audio_rate=48000, audio_channels=1, stop_event=None, oscquery=None):
+                 audio_in=None, audio_rate=48000, audio_channels=1, stop_event=None, oscquery=None,
+                 profile=False):
         self.preset_path = Path(preset_path)
+        self.profile = bool(profile)  # per-stage times (ti.sync at every stage): --profile only
+        self._dt_limits = collections.Counter()  # the limit that set each step, over the stats window
         self.scene = load_preset(self.preset_path)
         self.arch = arch
         self.size = size
@@ -222,9 +230,14 @@ class LiveLoop:
         iw = max(16, int(cfg_w * self.render_scale) // 2 * 2)
         ih = max(16, int(cfg_h * self.render_scale) // 2 * 2)
         pipe = Pipeline(scene, arch=self.arch, render=True, width=iw, height=ih, fps=self.fps)
-        pipe.sim.profile = True
-        pipe.renderer.profile = True
+        pipe.sim.profile = self.profile
+        pipe.renderer.profile = self.profile
+        pipe.step_hooks.append(self._count_step)
         return pipe
+
+    def _count_step(self, sim):
+        """After every step: which limit set its dt (a dict increment: no synchronisation)."""
+        self._dt_limits[sim.stats.dt_limit] += 1
 
     def _prepare_show(self):
         for k, path in enumerate(self.show_paths):
@@ -405,11 +418,15 @@ class LiveLoop:
 
         return cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR)
 
+    def _new_window(self) -> dict:
+        self._dt_limits = collections.Counter()
+        return {"frames": 0, "t0": time.monotonic(), "slow": 0, "steps": 0, "simulated": 0.0}
+
     def run(self) -> int:
         period = 1.0 / self.fps
         t_start = time.monotonic()
         next_t = t_start
-        window = {"frames": 0, "t0": time.monotonic(), "slow": 0, "steps": 0, "simulated": 0.0}
+        window = self._new_window()
         lat = {"seq": self.controls.last_change()[0], "last_ms": None}
         stage_ms: dict = {}
         dropped = 0
@@ -430,7 +447,8 @@ class LiveLoop:
             self._apply_requests()
             seq_before, t_change = self.controls.last_change()
             pipe = self.pipe
-            pipe.sim.timings, pipe.renderer.timings = {}, {}
+            if self.profile:
+                pipe.sim.timings, pipe.renderer.timings = {}, {}
             paused = self.controls.paused
             self.state = "paused" if paused else "running"
 
@@ -462,10 +480,15 @@ class LiveLoop:
             if seq_before != lat["seq"]:  # the first frame that reflects a control change
                 lat["seq"] = seq_before
                 lat["last_ms"] = (time.monotonic() - t_change) * 1e3
-            for k, v in pipe.timings_ms().items():
-                stage_ms[k] = stage_ms.get(k, 0.0) + v
+            if self.profile:  # per stage (synchronised): --profile
+                for k, v in pipe.timings_ms().items():
+                    stage_ms[k] = stage_ms.get(k, 0.0) + v
             frame_s = time.perf_counter() - frame_t0
+            # always, without a sync: the whole frame, its simulation (steps, the field refresh) and
+            # its render (which ends with the image's read-back, so its kernels are done)
             stage_ms["frame"] = stage_ms.get("frame", 0.0) + frame_s * 1e3
+            stage_ms["sim"] = stage_ms.get("sim", 0.0) + info.sim_ms
+            stage_ms["render"] = stage_ms.get("render", 0.0) + info.render_ms
             # the budget check runs after a step, so the sim overruns it by up to one step: that
             # overrun is left out of "other" (it is the sim's), the rest is what render & co. need
             other_s += 0.2 * (max(0.0, frame_s - info.sim_ms * 1e-3) - other_s)
@@ -477,7 +500,7 @@ class LiveLoop:
                 self.stats = self._stats(window["frames"] / el, {k: v / nfr for k, v in stage_ms.items()},
                                          dropped, lat["last_ms"], window, el)
                 self._publish()
-                window = {"frames": 0, "t0": time.monotonic(), "slow": 0, "steps": 0, "simulated": 0.0}
+                window = self._new_window()
                 stage_ms = {}
         return 0
 
@@ -509,6 +532,7 @@ class LiveLoop:
             "latency_ms": None,
             "dt_ms": 0.0,
             "dt_limit": "",
+            "dt_limits": {},
             "clamped": 0,
             "health": None,
             "ms": {},
@@ -566,6 +590,8 @@ class LiveLoop:
             },
             "dt_ms": round(float(self.pipe.sim.stats.dt) * 1e3, 3),
             "dt_limit": self.pipe.sim.stats.dt_limit,
+            # the limit that set each step of the window (max_dt, cfl, acceleration, frame, ...): counts
+            "dt_limits": dict(self._dt_limits.most_common()),
             "clamped": int(self.pipe.sim.stats.clamped),
             "health": self.health.stats(),
             "show": self.show.names(),
@@ -585,8 +611,7 @@ class LiveLoop:
             print(
                 f"live [{st['arch']}]: frame {st['frame']} {st['fps']:.1f} fps (target {st['target_fps']:g}) dropped {st['dropped']} "
                 f"realtime {st['realtime']:.2f} "
-                f"frame {ms.get('frame', 0):.0f} ms (sim {sum(v for k, v in ms.items() if k.startswith('sim.')):.0f}, "
-                f"render {sum(v for k, v in ms.items() if k.startswith('render.')):.0f}) "
+                f"frame {ms.get('frame', 0):.0f} ms (sim {ms.get('sim', 0):.0f}, render {ms.get('render', 0):.0f}) "
                 f"osc {st['osc'].get('received', 0)}/{st['osc'].get('rejected', 0)} rejected "
                 f"latency {st['latency_ms']} ms",
                 file=sys.stderr,
@@ -631,7 +656,7 @@ def run_live(args) -> int:
                         show=getattr(args, "show", None), audio_in=getattr(args, "audio_in", None),
                         audio_rate=getattr(args, "audio_rate", 48000),
                         audio_channels=getattr(args, "audio_channels", 1), stop_event=stop_event,
-                        oscquery=getattr(args, "oscquery", None))
+                        oscquery=getattr(args, "oscquery", None), profile=getattr(args, "profile", False))
         return loop.run()
     finally:
         if loop is not None:

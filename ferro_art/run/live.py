@@ -7,6 +7,13 @@ frame budget: when the CPU can not keep up, fewer substeps run (slow motion) rat
 frames. Sinks are non-blocking (latest frame wins, drops counted). Only what the scene and the
 flags ask for is started: no [inputs.osc] and no --osc -> no OSC server; no audio -> no decoder.
 
+What is driven by time besides the fluid (the spikes' growth and decay, the track's envelope of
+[inputs.audio]) follows the playing preset's ``live.clock``: "wall" (seconds since the preset
+started playing or was reset; the default) or "simulation" (the simulation's own time, so that in
+slow motion the spikes and the track slow down with the fluid). Keyframes always follow the
+simulation's time (the simulation evaluates them at every step), and live input (OSC, --audio-in)
+is always now.
+
 Timing: the stats' ``ms`` has the frame's, the simulation's and the render's wall time (no
 synchronisation needed: the render ends with a read-back). ``--profile`` adds each stage of the
 simulation and of the renderer (``sim.*``, ``render.*``); that makes every stage wait for its
@@ -156,6 +163,8 @@ class LiveLoop:
                  profile=False):
         self.preset_path = Path(preset_path)
         self.profile = bool(profile)  # per-stage times (ti.sync at every stage): --profile only
+        self._clock_t0 = None  # the wall clock's start (monotonic): the first frame after a play or reset
+        self.clock_time = 0.0  # what the last frame's time-driven parts were given (s, of self.clock)
         self._dt_limits = collections.Counter()  # the limit that set each step, over the stats window
         self.scene = load_preset(self.preset_path)
         self.arch = arch
@@ -239,6 +248,25 @@ class LiveLoop:
         """After every step: which limit set its dt (a dict increment: no synchronisation)."""
         self._dt_limits[sim.stats.dt_limit] += 1
 
+    # ---- the clock of the time-driven parts ---------------------------------------------------
+    @property
+    def clock(self) -> str:
+        """The playing preset's live.clock: "wall" or "simulation"."""
+        return self.scene.live.clock
+
+    def _restart_clock(self):
+        """A play (start, switch, reload) or a reset: the wall clock starts again at the next frame
+        (the simulation's clock is back at 0 with the pipeline's reset)."""
+        self._clock_t0 = None
+
+    def _clock_now(self, now: float) -> float:
+        """The time of the time-driven parts (the track's envelope) at monotonic time ``now``."""
+        if self.clock == "simulation":
+            return float(self.pipe.sim.time)
+        if self._clock_t0 is None:
+            self._clock_t0 = now
+        return now - self._clock_t0
+
     def _prepare_show(self):
         for k, path in enumerate(self.show_paths):
             if k > 0 and self.stop_event.is_set():
@@ -289,8 +317,7 @@ class LiveLoop:
             self.preset_path = Path(path)
             self.watcher = PresetWatcher(path)
         self.audio = audio
-        if audio is not None:
-            audio.start_clock()
+        self._restart_clock()  # the track (and the wall clock's spikes) from 0 with the new preset
         if self.audio_in is not None:
             self.audio_in.set_mapping_from_scene(scene)
         ms = (time.perf_counter() - t0) * 1e3
@@ -353,12 +380,14 @@ class LiveLoop:
             self.sinks.append(LiveSink(lambda: FfmpegSink(target, w, h, self.fps), name=target))
 
     # ---- the loop ----------------------------------------------------------------------
-    def _overrides(self, t_wall):
+    def _overrides(self, t):
+        """The overrides for the simulation: the controls, and the track's envelope at ``t`` (the
+        clock's time, :meth:`_clock_now`) or the live sound input's value now."""
         overrides = [self.controls.snapshot()]
         if self.audio_in is not None:
             overrides.append(dict([self.audio_in.override_now()]))
         elif self.audio is not None:
-            i, ov = self.audio.override_at_time(t_wall)
+            i, ov = self.audio.override_at_time(t)
             overrides.append({i: ov})
         return resolve_overrides(self.scene.magnets, self.pipe.sim.time, *overrides)
 
@@ -371,8 +400,7 @@ class LiveLoop:
             t0 = time.perf_counter()
             self.pipe.reset()
             self.health.reset()
-            if self.audio is not None:
-                self.audio.start_clock()
+            self._restart_clock()  # what the clock drives (the track, the spikes) starts over too
             self._event("reset", self.preset_path.stem, (time.perf_counter() - t0) * 1e3)
         scene = self.watcher.poll()
         if scene is not None:
@@ -424,8 +452,7 @@ class LiveLoop:
 
     def run(self) -> int:
         period = 1.0 / self.fps
-        t_start = time.monotonic()
-        next_t = t_start
+        next_t = time.monotonic()
         window = self._new_window()
         lat = {"seq": self.controls.last_change()[0], "last_ms": None}
         stage_ms: dict = {}
@@ -458,14 +485,17 @@ class LiveLoop:
                 nonlocal seq_before, t_change
                 if self.controls.last_change()[0] != seq_before and p.sim.magnetics is not None:
                     seq_before, t_change = self.controls.last_change()
-                    p.sim.set_overrides(self._overrides(time.monotonic() - t_start))
+                    p.sim.set_overrides(self._overrides(self._clock_now(time.monotonic())))
                     p.sim.magnetics.update_field(p.sim.magnet_states())
 
             # what this frame already spent (a reset, a switch, a reload) comes off the sim's share
             spent = time.perf_counter() - frame_t0
             budget = max(SIM_SHARE * period, (1.0 - FRAME_MARGIN) * period - other_s) - spent
-            img, info = pipe.frame(self._overrides(now - t_start), 0.0 if paused else period, period,
-                                   budget_s=budget, before_render=refresh)
+            # the spikes grow by the frame period (wall clock) or by the simulated seconds of this
+            # frame (simulation clock: None), the track's envelope is read at the clock's time
+            self.clock_time = self._clock_now(now)
+            img, info = pipe.frame(self._overrides(self.clock_time), 0.0 if paused else period,
+                                   period if self.clock == "wall" else None, budget_s=budget, before_render=refresh)
             self.health.check(pipe.sim)  # once a frame: speed, energy, magnetization against the preset's bounds
             window["steps"] += info.steps
             window["slow"] += 0 if info.complete else 1
@@ -533,6 +563,8 @@ class LiveLoop:
             "dt_ms": 0.0,
             "dt_limit": "",
             "dt_limits": {},
+            "clock": self.scene.live.clock,
+            "clock_time": 0.0,
             "clamped": 0,
             "health": None,
             "ms": {},
@@ -592,6 +624,8 @@ class LiveLoop:
             "dt_limit": self.pipe.sim.stats.dt_limit,
             # the limit that set each step of the window (max_dt, cfl, acceleration, frame, ...): counts
             "dt_limits": dict(self._dt_limits.most_common()),
+            "clock": self.clock,
+            "clock_time": round(self.clock_time, 4),
             "clamped": int(self.pipe.sim.stats.clamped),
             "health": self.health.stats(),
             "show": self.show.names(),

@@ -133,9 +133,13 @@ class Pipeline:
                 break
         return steps, sim.time >= target - 1e-12
 
-    def frame(self, overrides: dict, seconds: float, dt_render: float, budget_s=None, before_render=None):
+    def frame(self, overrides: dict, seconds: float, dt_render: float | None, budget_s=None, before_render=None):
         """One frame: set the magnets' overrides, advance ``seconds`` (within ``budget_s``),
         let ``before_render(pipeline)`` apply input that arrived meanwhile, render.
+
+        ``dt_render``: the time the spikes grow or decay by in this frame; None: the simulated
+        seconds this frame advanced (live.clock "simulation": the spikes keep the fluid's time,
+        also when the budget ran out before ``seconds``).
 
         Returns (image or None without a renderer, FrameInfo)."""
         info = FrameInfo()
@@ -149,6 +153,8 @@ class Pipeline:
             before_render(self)
         t1 = time.perf_counter()
         info.sim_ms = (t1 - t0) * 1e3
+        if dt_render is None:
+            dt_render = info.simulated
         img = self.render(dt_render) if self.renderer is not None else None
         info.render_ms = (time.perf_counter() - t1) * 1e3
         return img, info

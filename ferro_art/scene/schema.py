@@ -217,6 +217,23 @@ SCHEMA = Section(
             "Off-screen renderer.",
             optional=True,
         ),
+        "live": Section(
+            {
+                "clock": Key(
+                    "str",
+                    "wall",
+                    "live: the time that drives the spikes' growth and decay and the envelope of [inputs.audio]'s "
+                    "track. wall: wall time since the preset started playing or was reset (the track keeps the "
+                    "beat; when the CPU can not keep up, the fluid moves in slow motion under spikes and a track "
+                    "that do not); simulation: the simulation's time, so all of the picture slows down together "
+                    "(the track too, and a pause holds the spikes). Keyframes always follow the simulation's time, "
+                    "live input (OSC, --audio-in) is always now; render and simulate run on the simulation's time "
+                    "anyway",
+                    choices=("wall", "simulation"),
+                ),
+            },
+            "The live loop (`ferro-art live`); the other commands ignore it.",
+        ),
         "output": Section(
             {
                 "path": Key("str", "", "default output file of `render` (relative to the working directory)"),

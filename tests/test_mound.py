@@ -7,8 +7,9 @@ Mbar H = chi H^2 / 2, H and M = chi H inside the fluid, M_n normal to the surfac
 over 0.5 s are averaged (ferro_art/report/mound.py: the height of a column is its top particle's
 z, H is the solved field at that particle, normals from the mean height map).
 
-Measured (2 CPU threads, ~40 s with the build): dh_sim 8.18 +- 0.18 mm against dh_pred 8.16 mm (ratio
-1.00; 0.98 on one thread); the Mbar H term alone predicts 2.3 mm. Before the normal traction was in
+Measured (2 CPU threads, ~40 s with the build): dh_sim 8.28 +- 0.18 mm against dh_pred 8.40 mm (ratio
+0.986; 0.956 without the pressure gauge of kelvin_force.py, which took 2.7x the steps); the Mbar H term
+alone predicts 2.4 mm. Before the normal traction was in
 the Kelvin force (kelvin_force.py) the same scene settled at 4.2 mm against 11.9 (ratio 0.35): the
 SPH body force alone makes only the Mbar H part (4.8 mm predicted there, ratio 0.87). The traction
 is off by default (the preset key magnetization.normal_traction: with it the SPH surface also goes
@@ -35,7 +36,9 @@ WINDOW, EVERY = 0.5, 0.05  # s: 11 snapshots
 #   +0.5 mm (6 %) on the mound it makes (dh_up 8.6 mm against dh_full 8.2).
 # - noise: the DFSPH noise floor of a pool under ~40 g at the floor (v_rms ~ 2 cm/s) scatters the
 #   mound by 0.2 mm between snapshots (2.5 %); the density solve's tolerance is 5e-4.
-TOL = 0.25
+# With the pressure gauge (docs/physics.md 6.6) the ratio is 0.986 (0.956 without it): 10 % is four
+# times the snapshot scatter from it.
+TOL = 0.10
 
 
 @pytest.fixture(scope="module")
@@ -76,9 +79,11 @@ def test_the_pool_is_settled_and_the_balance_is_uncapped(settled):
     assert abs(first["dh_sim"] - second["dh_sim"]) < 0.25 * dx, (first["dh_sim"], second["dh_sim"])
     assert ke[half:].mean() < 2.0 * ke[:half].mean() and ke.mean() < 3e-5, ke
     # the Kelvin force never reaches its cap (a capped force is not a gradient: no Bernoulli balance);
-    # the largest non-pressure acceleration, measured ~40 g (the floor over the dipole), against 1000 g
+    # and with the pressure gauge the largest non-pressure acceleration is the surface's (measured 5.0 g),
+    # not the 40 g the pressure balances at the floor over the dipole (the time step follows it)
     a = np.linalg.norm(sim.p.a.to_numpy()[: sim.n], axis=1).max()
     assert a < 0.2 * sim.scene.magnetization.kelvin_force_max * 9.81, a / 9.81
+    assert a < 10 * 9.81, a / 9.81
     assert sim.magnetics.unconverged == 0
     assert sim.clamped_worst <= 0.01 * sim.n
 
@@ -95,3 +100,24 @@ def test_mound_height_follows_the_ferrohydrodynamic_bernoulli_balance(settled):
     assert abs(sim_dh - pred) <= TOL * pred, msg
     # and the traction is in: the Mbar H term alone (measured 2.3 mm) is 3.5x too small
     assert sim_dh > 2.0 * m["dh_mbar"], msg
+
+
+def test_the_bulk_holds_the_ferrohydrostatic_balance_with_the_gauge_pressure(settled):
+    """At rest p - phi + rho g z is constant in the bulk (phi the Kelvin potential with the traction
+    term, p the pressure Simulation.pressures() reports: the solver's plus the part (phi - C)+ that
+    the pressure gauge keeps out of it). Measured over 5 snapshots: its spread 16-20 Pa against the
+    pressure's own 460 Pa (4 %); the solver's part alone 410 Pa. The gauge's ceiling C: ~200 J/m^3
+    against the potential's 3,000 at the floor (93 % of it goes to the pressure)."""
+    sim, _, _ = settled
+    x, P = sim.positions(), sim.pressures()
+    pot = sim.magnetics.potential_numpy()
+    rho0 = sim.scene.material.rest_density
+    bulk = (sim.densities() > 0.99 * rho0) & (sim.p.k.to_numpy()[: sim.n] > 0) & (x[:, 2] < x[:, 2].max() - 0.006)
+    assert bulk.sum() > 0.5 * sim.n
+    B = P - pot + rho0 * 9.81 * x[:, 2]
+    # 15 %: 3.5x the measured 4 % (SPH pressure noise of a pool under ~40 g at the floor)
+    assert B[bulk].std() < 0.15 * P[bulk].std(), (B[bulk].std(), P[bulk].std())
+    cap = float(sim.magnetics.potential_cap[None])
+    assert 0 < cap < 0.2 * pot.max(), (cap, pot.max())  # the gauge acted
+    k_only = sim.pressure.pressure_ratio(sim.n) * rho0 - pot + rho0 * 9.81 * x[:, 2]
+    assert k_only[bulk].std() > 0.5 * P[bulk].std()  # and the add-back is what makes the balance

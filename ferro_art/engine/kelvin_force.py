@@ -32,12 +32,22 @@ With the traction a level surface under a normal field is unstable above the Ros
 (docs/physics.md §7), as it should be: the SPH then grows its own surface waves there (presets/stress/
 chi_10.toml, M = 1.6 Mc at chi = 10: the pool no longer rests, 0.44 m/s after 60 steps). So it is
 off unless the preset asks for it (magnetization.normal_traction; tests/data/mound.toml does).
+
+Pressure gauge (docs/physics.md 6.6). In a pool over a magnet the potential is largest at the floor.
+There the pressure balances a Kelvin acceleration of 10-40 g, and as an explicit force that set the
+time step (0.25 sqrt(h / a): 1 ms). The pressure it leaves at the floor is stiff (k ~ 1 m^2/s^2),
+so only dropping the limit let the floor particles shake. The potential's part above its free-surface
+maximum C, (phi - C)+, vanishes on the whole free surface, so it is a pure pressure: the force is taken
+from min(phi, C), the same flow, the pressure lower by (phi - C)+. C is the largest potential of the
+particles without pressure or neighbours (the free surface, and spray: surface_potential). A bulk
+particle taken for surface only raises C, the safe side.
 """
 import taichi as ti
 
 from .kernels import cubic_grad
 
 MU0 = 4e-7 * 3.141592653589793
+SURFACE_DENSITY = 0.97  # density ratio below which a particle counts as free surface (the top layer reads 0.6-0.9)
 
 
 @ti.func
@@ -49,20 +59,32 @@ def _potential(h, chi, traction, up):
 
 
 @ti.kernel
-def _kelvin_force(p: ti.template(), H: ti.template(), chi: ti.f32, a_max: ti.f32, symmetric: ti.i32,
-                  traction: ti.f32, up: ti.types.vector(3, ti.f32)):
+def _surface_potential(p: ti.template(), H: ti.template(), chi: ti.f32, traction: ti.f32,
+                       up: ti.types.vector(3, ti.f32), out: ti.template()):
+    """out[None] = the largest potential phi + psi on the free surface: over the particles that carry no
+    pressure (k = 0 after the last density solve) or lack neighbours (rho < SURFACE_DENSITY)."""
+    c = 0.0
     for i in range(p.nf[None]):
-        phi_i = _potential(H[i], chi, traction, up)
+        if p.k[i] <= 0.0 or p.rho[i] < SURFACE_DENSITY:
+            ti.atomic_max(c, _potential(H[i], chi, traction, up))
+    out[None] = c
+
+
+@ti.kernel
+def _kelvin_force(p: ti.template(), H: ti.template(), chi: ti.f32, a_max: ti.f32, symmetric: ti.i32,
+                  traction: ti.f32, up: ti.types.vector(3, ti.f32), cap: ti.template()):
+    c = cap[None]
+    for i in range(p.nf[None]):
+        phi_i = ti.min(_potential(H[i], chi, traction, up), c)
         g = ti.Vector([0.0, 0.0, 0.0])
         for k in range(p.grid.nb_count[i]):
             j = p.grid.nb[i, k]
-            if j < p.cap:
-                phi_j = _potential(H[j], chi, traction, up)
-                w = p.vol[j] / p.rho[j] * cubic_grad(p.x[i] - p.x[j], p.h)
-                if symmetric:
-                    g += (phi_i + phi_j) * w  # symmetric variant of eq. 12's sum: spurious normal force at the surface
-                else:
-                    g += (phi_j - phi_i) * w
+            phi_j = ti.min(_potential(H[j], chi, traction, up), c)
+            w = p.vol[j] / p.rho[j] * cubic_grad(p.x[i] - p.x[j], p.h)
+            if symmetric:
+                g += (phi_i + phi_j) * w  # symmetric variant of eq. 12's sum: spurious normal force at the surface
+            else:
+                g += (phi_j - phi_i) * w
         acc = g / (p.rho0 * p.rho[i])
         n = acc.norm()
         if n > a_max:
@@ -70,10 +92,30 @@ def _kelvin_force(p: ti.template(), H: ti.template(), chi: ti.f32, a_max: ti.f32
         p.a[i] += acc
 
 
-def add_kelvin_force(p, H, chi, a_max, symmetric=0, traction=0.0, up=(0.0, 0.0, 1.0)):
+_NO_CAP = {}
+
+
+def _no_cap():
+    """A 0-d field holding +inf (per Taichi runtime: fields die with ti.reset)."""
+    f = _NO_CAP.get("f")
+    if f is None:
+        f = _NO_CAP["f"] = ti.field(ti.f32, ())
+    f[None] = float("inf")
+    return f
+
+
+def surface_potential(p, H, chi, out, traction=0.0, up=(0.0, 0.0, 1.0)):
+    """out[None] = the largest Kelvin potential (phi + psi, in J/m^3) on the free surface (see the
+    module doc: the pressure gauge). Stays on the device: no read-back."""
+    _surface_potential(p, H, float(chi), float(traction), ti.Vector([float(c) for c in up]), out)
+
+
+def add_kelvin_force(p, H, chi, a_max, symmetric=0, traction=0.0, up=(0.0, 0.0, 1.0), cap=None):
     """Add the Kelvin acceleration (capped at ``a_max`` m/s^2) to p.a.
 
     ``traction`` 1: with the free surface's normal traction as the gauge term mu0 (M . up)^2 / 2;
-    0: the Kelvin body force alone. ``up``: unit vector against gravity.
+    0: the Kelvin body force alone. ``up``: unit vector against gravity. ``cap``: a 0-d field with the
+    potential's ceiling (surface_potential; the module doc's pressure gauge); None: none.
     """
-    _kelvin_force(p, H, float(chi), float(a_max), int(symmetric), float(traction), ti.Vector([float(c) for c in up]))
+    _kelvin_force(p, H, float(chi), float(a_max), int(symmetric), float(traction), ti.Vector([float(c) for c in up]),
+                  cap if cap is not None else _no_cap())

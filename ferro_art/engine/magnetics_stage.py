@@ -18,6 +18,7 @@ time of its parts in ``timings`` (seconds; keys ``h_ext``, ``solve``, ``products
 """
 import time
 
+import numpy as np
 import taichi as ti
 
 
@@ -33,7 +34,7 @@ def _copy(src: ti.template(), dst: ti.template(), n: ti.i32):
     for i in range(n):
         dst[i] = src[i]
 
-from .kelvin_force import add_kelvin_force
+from .kelvin_force import add_kelvin_force, surface_potential
 from .magnetization import MagnetizationSolver
 from .magnets import MagnetSet
 
@@ -47,6 +48,7 @@ class MagneticsStage:
         self.h_ext = ti.Vector.field(3, ti.f32, cap)
         self.h_ext_solved = ti.Vector.field(3, ti.f32, cap)  # H_ext that the current H was solved with
         self.solver = MagnetizationSolver(cap)
+        self.potential_cap = ti.field(ti.f32, ())  # the pressure gauge's ceiling (kelvin_force.py)
         self.timings: dict = {}
         self.cpu_timings: dict = {}
         self.configure(s)
@@ -61,6 +63,8 @@ class MagneticsStage:
         # the full ferrohydrodynamic Bernoulli balance with it (tests/test_mound.py), half of it at chi = 1
         # without; with it the surface turns Rosensweig-unstable above Mc. magnetization.normal_traction
         self.normal_traction = bool(self.cfg.normal_traction)
+        # the Kelvin potential above its free-surface level goes to the pressure (kelvin_force.py)
+        self.pressure_gauge = bool(self.cfg.pressure_gauge)
         # the free surface's magnetic normal traction mu0 M_n^2 / 2, as the gauge term of kelvin_force.py
         # with the normal taken as "up" (against gravity; +z without gravity)
         g = [float(c) for c in s.solver.gravity]
@@ -134,7 +138,12 @@ class MagneticsStage:
             prof = bool(getattr(self.sim, "profile", False))
             if prof:
                 t = self._now()
-            add_kelvin_force(self.sim.p, self.solver.H, self.chi, self.a_max, 0, float(self.normal_traction), self.up)
+            tr = float(self.normal_traction)
+            cap = None
+            if self.pressure_gauge:
+                surface_potential(self.sim.p, self.solver.H, self.chi, self.potential_cap, tr, self.up)
+                cap = self.potential_cap
+            add_kelvin_force(self.sim.p, self.solver.H, self.chi, self.a_max, 0, tr, self.up, cap)
             if prof:
                 self._lap("kelvin", t)
         self.steps += 1
@@ -147,6 +156,22 @@ class MagneticsStage:
         return dict(steps=self.steps, solves=self.solves, matvecs=self.matvecs,
                     matvecs_per_solve=self.matvecs / self.solves if self.solves else 0.0,
                     matvecs_per_step=self.matvecs / self.steps if self.steps else 0.0)
+
+    def potential_numpy(self):
+        """The Kelvin potential phi (+ the traction term) at the fluid particles, J/m^3 (kelvin_force.py)."""
+        H = self.field_numpy().astype(np.float64)
+        mu0 = 4e-7 * np.pi
+        pot = 0.5 * mu0 * self.chi * (H * H).sum(1)
+        if self.normal_traction:
+            pot += 0.5 * mu0 * (self.chi * (H @ np.asarray(self.up))) ** 2
+        return pot
+
+    def gauge_pressure_numpy(self):
+        """(phi - C)+, in Pa: the part of the pressure the gauge leaves out of the solver's k (zero
+        without the gauge); Simulation.pressures() adds it back."""
+        if not (self.pressure_gauge and self.chi > 0) or self.steps == 0:
+            return np.zeros(self.sim.n)
+        return np.maximum(self.potential_numpy() - float(self.potential_cap[None]), 0.0)
 
     def field_numpy(self):
         return self.solver.H.to_numpy()[: self.sim.n]

@@ -67,6 +67,7 @@ STEP_SHARE = 0.8  # step_toward: a frame's last piece above this share of the fr
 class StepStats:
     dt: float = 0.0
     dt_limit: str = ""
+    dt_limit_free: str = ""  # the limit of the free step, before a frame's end shortened it ("frame")
     max_speed: float = 0.0
     density_iterations: int = 0
     divergence_iterations: int = 0
@@ -253,6 +254,7 @@ class Simulation:
         vmax, amax = float(vmax), float(amax)  # Python floats: dt and time stay float64, never float32
         dt, st.dt_limit = choose_dt(s.solver, s.material, self.h, self.p.spacing, vmax, amax, self.pressure.dt_limits(self.h, vmax))
         self.dt_free = dt  # the step the limits allow, before a frame's end shortens it (step_toward)
+        st.dt_limit_free = st.dt_limit
         if max_dt is not None and max_dt < dt:
             dt, st.dt_limit = max_dt, "frame"
         if dt < s.solver.min_dt and st.dt_limit != "frame":
@@ -378,8 +380,12 @@ class Simulation:
 
     def pressures(self) -> np.ndarray:
         """Pressure in Pa. DFSPH: rho0 (k + k_v), both solves act as pressure on the velocities
-        (Bender & Koschier 2017); WCSPH: the Tait pressure."""
-        return self.pressure.pressure_ratio(self.n) * self.p.rho0
+        (Bender & Koschier 2017); WCSPH: the Tait pressure. With magnets, plus the Kelvin potential's
+        part that the pressure gauge keeps out of the solve (kelvin_force.py)."""
+        p = self.pressure.pressure_ratio(self.n) * self.p.rho0
+        if self.magnetics is not None:
+            p = p + self.magnetics.gauge_pressure_numpy()
+        return p
 
     def magnetic_field(self):
         """H at the fluid particles (A/m), or None for a scene without magnets."""

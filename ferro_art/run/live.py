@@ -246,7 +246,7 @@ class LiveLoop:
 
     def _count_step(self, sim):
         """After every step: which limit set its dt (a dict increment: no synchronisation)."""
-        self._dt_limits[sim.stats.dt_limit] += 1
+        self._dt_limits[sim.stats.dt_limit_free] += 1  # what bounds the step; a frame's end only splits it evenly
 
     # ---- the clock of the time-driven parts ---------------------------------------------------
     @property
@@ -621,7 +621,7 @@ class LiveLoop:
                 "reason": mag.last_info.get("reason", ""),
             },
             "dt_ms": round(float(self.pipe.sim.stats.dt) * 1e3, 3),
-            "dt_limit": self.pipe.sim.stats.dt_limit,
+            "dt_limit": self.pipe.sim.stats.dt_limit_free,
             # the limit that set each step of the window (max_dt, cfl, acceleration, frame, ...): counts
             "dt_limits": dict(self._dt_limits.most_common()),
             "clock": self.clock,

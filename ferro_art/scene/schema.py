@@ -184,6 +184,11 @@ SCHEMA = Section(
                     "add the free surface's magnetic normal traction mu0 Mn^2/2: the mound over a magnet then "
                     "follows the full ferrohydrodynamic Bernoulli balance (without it only its Mbar H part); above Mc "
                     "the SPH surface itself then grows Rosensweig waves (docs/physics.md 6.5)"),
+                "pressure_gauge": Key(
+                    "bool", True,
+                    "let the pressure carry the Kelvin potential above its free-surface level: the same flow, but "
+                    "the time step follows the surface's forces, not the 10-40 g that pressure balances at the floor "
+                    "over a magnet (docs/physics.md 6.6)"),
             },
             "Magnetization solve and Kelvin force (used only when there are magnets).",
         ),

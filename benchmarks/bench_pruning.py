@@ -17,8 +17,8 @@ import taichi as ti
 
 from ferro_art.engine import backend
 from ferro_art.engine.density import compute_density
-from ferro_art.engine.boundary import CLAMP_MARGIN, enforce_container
-from ferro_art.engine.integrate import clear_and_gravity, drift, kick
+from ferro_art.engine.boundary import CLAMP_MARGIN, drift_and_contain
+from ferro_art.engine.integrate import clear_and_gravity
 from ferro_art.engine.simulation import Simulation
 from ferro_art.engine.surface_tension import add_akinci_surface_tension, compute_normals
 from ferro_art.engine.viscosity import add_viscosity
@@ -48,10 +48,8 @@ def plain_step(sim, dt):
     add_viscosity(p, sim.scene.material.viscosity)
     compute_normals(p)
     add_akinci_surface_tension(p, sim.scene.material.surface_tension)
-    kick(p, dt)
-    sim.pressure.density_solve(dt)
-    drift(p, dt)
-    enforce_container(p, ti.Vector(list(map(float, sim.size))), CLAMP_MARGIN * p.spacing)
+    sim.pressure.advance_velocities(dt)  # the kick, then the density solve
+    drift_and_contain(p, dt, ti.Vector(list(map(float, sim.size))), CLAMP_MARGIN * p.spacing)
 
 
 def main():

@@ -50,23 +50,39 @@ def calibrate_boundary(p, x_fluid: np.ndarray, size) -> float:
     return gamma
 
 
+@ti.func
+def _contain(p: ti.template(), i, size, margin):
+    """Clamp particle i into [margin, size - margin], its outward velocity removed; 1 if it was caught."""
+    hit = 0
+    for a in ti.static(range(3)):
+        if p.x[i][a] < margin:
+            p.x[i][a] = margin
+            if p.v[i][a] < 0:
+                p.v[i][a] = 0.0
+            hit = 1
+        elif p.x[i][a] > size[a] - margin:
+            p.x[i][a] = size[a] - margin
+            if p.v[i][a] > 0:
+                p.v[i][a] = 0.0
+            hit = 1
+    return hit
+
+
 @ti.kernel
 def enforce_container(p: ti.template(), size: ti.types.vector(3, ti.f32), margin: ti.f32) -> ti.i32:
     """Clamp fluid into [margin, size - margin] and remove outward velocity; returns how many
     particles were clamped (once each, whatever the number of walls)."""
     clamped = 0
     for i in range(p.nf[None]):
-        hit = 0
-        for a in ti.static(range(3)):
-            if p.x[i][a] < margin:
-                p.x[i][a] = margin
-                if p.v[i][a] < 0:
-                    p.v[i][a] = 0.0
-                hit = 1
-            elif p.x[i][a] > size[a] - margin:
-                p.x[i][a] = size[a] - margin
-                if p.v[i][a] > 0:
-                    p.v[i][a] = 0.0
-                hit = 1
-        clamped += hit
+        clamped += _contain(p, i, size, margin)
+    return clamped
+
+
+@ti.kernel
+def drift_and_contain(p: ti.template(), dt: ti.f32, size: ti.types.vector(3, ti.f32), margin: ti.f32) -> ti.i32:
+    """x += dt v, then the clamp of enforce_container, in one pass; returns how many it caught."""
+    clamped = 0
+    for i in range(p.nf[None]):
+        p.x[i] += dt * p.v[i]
+        clamped += _contain(p, i, size, margin)
     return clamped

@@ -1,4 +1,5 @@
-"""Symplectic Euler, the three pieces every step shares: a = g, v += dt a, x += dt v."""
+"""Symplectic Euler: a = g, v += dt a (WCSPH; DFSPH kicks inside its density solve's first launch);
+x += dt v is fused with the container's clamp (boundary.drift_and_contain)."""
 import taichi as ti
 
 
@@ -12,9 +13,3 @@ def clear_and_gravity(p: ti.template(), g: ti.types.vector(3, ti.f32)):
 def kick(p: ti.template(), dt: ti.f32):
     for i in range(p.nf[None]):
         p.v[i] += dt * p.a[i]
-
-
-@ti.kernel
-def drift(p: ti.template(), dt: ti.f32):
-    for i in range(p.nf[None]):
-        p.x[i] += dt * p.v[i]

@@ -42,7 +42,7 @@ class NeighbourGrid:
     def cell_index(self, c):
         return (c[0] * self.dims[1] + c[1]) * self.dims[2] + c[2]
 
-    @ti.kernel
+    @ti.func
     def _count(self, x: ti.template(), m: ti.i32):
         for c in range(self.n_cells):
             self.cell_count[c] = 0
@@ -52,13 +52,13 @@ class NeighbourGrid:
             self.cell_of[i] = c
             self.rank[i] = ti.atomic_add(self.cell_count[c], 1)
 
-    @ti.kernel
+    @ti.func
     def _prefix_sum(self):
         ti.loop_config(serialize=True)
         for c in range(self.n_cells):
             self.cell_start[c + 1] = self.cell_start[c] + self.cell_count[c]
 
-    @ti.kernel
+    @ti.func
     def _scatter(self, m: ti.i32):
         for i in range(m):
             self.sorted[self.cell_start[self.cell_of[i]] + self.rank[i]] = i
@@ -73,15 +73,18 @@ class NeighbourGrid:
                     m2 -= 1
                 self.sorted[m2 + 1] = v
 
-    @ti.kernel
+    @ti.func
     def _gather(self, x: ti.template(), m: ti.i32):
         for k in range(m):
             self.x_sorted[k] = x[self.sorted[k]]
 
-    @ti.kernel
+    @ti.func
     def _lists(self, x: ti.template(), n_query: ti.i32):
         h2 = self.h * self.h
-        for i in range(n_query):
+        # queries in cell order (i = sorted[q]): the threads walk the grid cell by cell, so the cells a
+        # query reads were just read by the one before (each list itself is the same in any order)
+        for q in range(n_query):
+            i = self.sorted[q]
             xi = x[i]
             ci = self.cell_coord(xi)
             cnt = 0
@@ -107,10 +110,15 @@ class NeighbourGrid:
                 # last found (a truncated list is already wrong; it is counted, and issue 22 reports it)
             self.nb_count[i] = ti.min(cnt, MAX_NEIGHBOURS)
 
+    @ti.kernel
+    def _build(self, x: ti.template(), n: ti.i32):
+        """The whole build in one launch: each pass is a top-level loop of its own, run in order."""
+        self._count(x, n)
+        self._prefix_sum()
+        self._scatter(n)
+        self._gather(x, n)
+        self._lists(x, n)
+
     def build(self, x, n_fluid: int):
         """Rebuild the grid over the fluid x[0:n_fluid] and its neighbour lists."""
-        self._count(x, n_fluid)
-        self._prefix_sum()
-        self._scatter(n_fluid)
-        self._gather(x, n_fluid)
-        self._lists(x, n_fluid)
+        self._build(x, n_fluid)

@@ -22,7 +22,6 @@ makes them independent of thread order: same preset + seed -> the same iteration
 """
 import taichi as ti
 
-from .integrate import kick
 from .kernels import cubic_grad
 from .neighbours import MAX_NEIGHBOURS
 
@@ -75,8 +74,15 @@ def density_rate(p: ti.template(), gw: ti.template(), gb: ti.template(), i):
     return d
 
 
-@ti.kernel
-def _divergence_residual(p: ti.template(), gw: ti.template(), gb: ti.template(), nb_eff: ti.template(), dt: ti.f32) -> ti.i64:
+# The solve's passes are ti.funcs, composed into one kernel per Jacobi iteration (update k, apply the
+# increments, the next residual): a top-level loop of a ti.func called at a kernel's top level is a
+# parallel loop of its own, run in order, so the result is the same, bit for bit, as one kernel per
+# pass, at a third of the launches (on the live preset ~25 a step, ~80 us of Python and launch each).
+DIVERGENCE, DENSITY = 0, 1
+
+
+@ti.func
+def _divergence_residual(p: ti.template(), gw: ti.template(), gb: ti.template(), nb_eff: ti.template(), dt):
     """s_i = D(rho/rho0)/Dt (signed, so the warm-started k can relax); error = mean compression * dt."""
     total = ti.i64(0)
     for i in range(p.nf[None]):
@@ -89,9 +95,8 @@ def _divergence_residual(p: ti.template(), gw: ti.template(), gb: ti.template(),
     return total
 
 
-@ti.kernel
-def _density_residual(p: ti.template(), gw: ti.template(), gb: ti.template(), nb_eff: ti.template(), dt: ti.f32,
-                      share: ti.f32) -> ti.i64:
+@ti.func
+def _density_residual(p: ti.template(), gw: ti.template(), gb: ti.template(), nb_eff: ti.template(), dt, share):
     total = ti.i64(0)
     for i in range(p.nf[None]):
         pred = p.rho[i] + dt * density_rate(p, gw, gb, i)
@@ -103,8 +108,18 @@ def _density_residual(p: ti.template(), gw: ti.template(), gb: ti.template(), nb
     return total
 
 
-@ti.kernel
-def _update_k(p: ti.template(), kf: ti.template(), dt: ti.f32, scale: ti.f32):
+@ti.func
+def _residual(p: ti.template(), gw: ti.template(), gb: ti.template(), nb_eff: ti.template(), dt, share, kind: ti.template()):
+    total = ti.i64(0)
+    if ti.static(kind == DIVERGENCE):
+        total = _divergence_residual(p, gw, gb, nb_eff, dt)
+    else:
+        total = _density_residual(p, gw, gb, nb_eff, dt, share)
+    return total
+
+
+@ti.func
+def _update_k(p: ti.template(), kf: ti.template(), scale):
     """k_i <- max(k_i + s_i a_i * scale, 0); kf holds the increment to apply next in p.s."""
     for i in range(p.nf[None]):
         old = kf[i]
@@ -115,14 +130,8 @@ def _update_k(p: ti.template(), kf: ti.template(), dt: ti.f32, scale: ti.f32):
         p.s[i] = new - old  # increment applied to velocities below
 
 
-@ti.kernel
-def _scale(kf: ti.template(), n: ti.i32, f: ti.f32):
-    for i in range(n):
-        kf[i] *= f
-
-
-@ti.kernel
-def _apply(p: ti.template(), gw: ti.template(), gb: ti.template(), inc: ti.template(), dv_out: ti.template(), dt: ti.f32):
+@ti.func
+def _apply(p: ti.template(), gw: ti.template(), gb: ti.template(), inc: ti.template(), dv_out: ti.template(), dt):
     for i in range(p.nf[None]):
         dv = -inc[i] * gb[i]  # the walls: the particle's own pressure
         for k in range(p.grid.nb_count[i]):
@@ -131,6 +140,29 @@ def _apply(p: ti.template(), gw: ti.template(), gb: ti.template(), inc: ti.templ
         dv_out[i] = dv  # Jacobi: all increments from the old velocities, then applied at once
     for i in range(p.nf[None]):
         p.v[i] += dt * dv_out[i]
+
+
+@ti.kernel
+def _start(p: ti.template(), gw: ti.template(), gb: ti.template(), nb_eff: ti.template(), kf: ti.template(),
+           dv: ti.template(), dt: ti.f32, warm: ti.f32, share: ti.f32, kick: ti.template(), kind: ti.template()) -> ti.i64:
+    """[v += dt a (the non-pressure forces: the density solve)], the warm start k * warm applied, the
+    first residual (in p.s; returns its fixed-point sum)."""
+    if ti.static(kick):
+        for i in range(p.nf[None]):
+            p.v[i] += dt * p.a[i]
+    for i in range(p.nf[None]):  # (not under an `if`: a loop there would not be a parallel one)
+        kf[i] *= warm  # warm = 1: bit for bit unchanged
+    _apply(p, gw, gb, kf, dv, dt)
+    return _residual(p, gw, gb, nb_eff, dt, share, kind)
+
+
+@ti.kernel
+def _iterate(p: ti.template(), gw: ti.template(), gb: ti.template(), nb_eff: ti.template(), kf: ti.template(),
+             dv: ti.template(), dt: ti.f32, scale: ti.f32, share: ti.f32, kind: ti.template()) -> ti.i64:
+    """One Jacobi iteration: k from the residual, its increments applied, the next residual."""
+    _update_k(p, kf, scale)  # leaves the increments in p.s
+    _apply(p, gw, gb, p.s, dv, dt)
+    return _residual(p, gw, gb, nb_eff, dt, share, kind)
 
 
 @ti.data_oriented
@@ -183,8 +215,8 @@ class DFSPH:
 
     def advance_velocities(self, dt, dt_prev=None):
         """v += dt a (non-pressure forces), then the density solve: rho* = rho0 (dt_prev: the
-        step before; a shorter dt removes dt / dt_prev of the density error)."""
-        kick(self.p, dt)
+        step before; a shorter dt removes dt / dt_prev of the density error). The kick runs in the
+        solve's first launch."""
         self.density_solve(dt, dt_prev)
 
     def stats(self):
@@ -198,35 +230,32 @@ class DFSPH:
     def compute_factor(self):
         compute_factor(self.p, self.gw, self.gb, self.nb_eff)
 
-    def _solve(self, kf, residual, dt, tol, scale, dt_then, power, *extra):
+    def _solve(self, kf, kind, dt, tol, scale, dt_then, power, share=1.0, kick=False):
         p, n = self.p, self.p.n_fluid
         # warm start: apply last step's pressure first (Bender & Koschier 2017, section 4.3),
         # scaled to this step's length (see the module doc)
         f = self.warm_factor(dt_then, dt, power)
-        if f < 1.0:
-            _scale(kf, n, f)
-        _apply(p, self.gw, self.gb, kf, self.dv, dt)
-        it, err = 0, 0.0
+        args = (p, self.gw, self.gb, self.nb_eff, kf, self.dv, dt)
+        total = _start(*args, f, share, kick, kind)
+        it = 0
         while True:
-            err = residual(p, self.gw, self.gb, self.nb_eff, dt, *extra) / FIXED / n
+            err = total / FIXED / n
             if (it >= self.cfg.min_iterations and err <= tol) or it >= self.cfg.max_iterations:
                 break
-            _update_k(p, kf, dt, scale)  # leaves the increments in p.s
-            _apply(p, self.gw, self.gb, p.s, self.dv, dt)
+            total = _iterate(*args, scale, share, kind)
             it += 1
         return it, err
 
     def divergence_solve(self, dt):
-        it, err = self._solve(self.p.kv, _divergence_residual, dt, self.cfg.max_divergence_error, RELAX / dt,
-                              self.dt_kv, 1)
+        it, err = self._solve(self.p.kv, DIVERGENCE, dt, self.cfg.max_divergence_error, RELAX / dt, self.dt_kv, 1)
         self.dt_kv = dt
         self.last["divergence_iterations"] = it
         self.last["divergence_error"] = err
 
     def density_solve(self, dt, dt_prev=None):
         share = 1.0 if not dt_prev or dt >= dt_prev else dt / dt_prev
-        it, err = self._solve(self.p.k, _density_residual, dt, self.cfg.max_density_error, RELAX / (dt * dt),
-                              self.dt_k, 2, share)
+        it, err = self._solve(self.p.k, DENSITY, dt, self.cfg.max_density_error, RELAX / (dt * dt), self.dt_k, 2,
+                              share, kick=True)
         self.dt_k = dt
         self.last["density_iterations"] = it
         self.last["density_error"] = err

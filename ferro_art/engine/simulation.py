@@ -22,10 +22,10 @@ import taichi as ti
 from ..scene import count_fluid_particles, lattice_counts, load_preset
 from ..scene.animation import magnet_states
 from . import backend
-from .boundary import CLAMP_MARGIN, calibrate_boundary, enforce_container
+from .boundary import CLAMP_MARGIN, calibrate_boundary, drift_and_contain
 from .density import compute_density
 from .forces import force_stages
-from .integrate import clear_and_gravity, drift
+from .integrate import clear_and_gravity
 from .particles import Particles
 from .timestep import choose_dt, max_speed_and_acceleration
 
@@ -235,8 +235,8 @@ class Simulation:
         dt = self._choose_dt(max_dt)
         self.pressure.advance_velocities(dt, self.dt)  # self.dt: the step before
         self._lap("pressure_solve")
-        drift(p, dt)
-        self.stats.clamped = enforce_container(p, self.size_vec, CLAMP_MARGIN * p.spacing)  # the last line: counted
+        # x += dt v, and the container's clamp behind the walls: the last line, counted
+        self.stats.clamped = drift_and_contain(p, dt, self.size_vec, CLAMP_MARGIN * p.spacing)
         self.clamped_worst = max(self.clamped_worst, self.stats.clamped)
         self._lap("integrate")
         self._record(dt)

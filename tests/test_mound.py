@@ -7,8 +7,8 @@ Mbar H = chi H^2 / 2, H and M = chi H inside the fluid, M_n normal to the surfac
 over 0.5 s are averaged (ferro_art/report/mound.py: the height of a column is its top particle's
 z, H is the solved field at that particle, normals from the mean height map).
 
-Measured (2 CPU threads, ~40 s with the build): dh_sim 8.28 +- 0.18 mm against dh_pred 8.40 mm (ratio
-0.986; 0.956 without the pressure gauge of kelvin_force.py, which took 2.7x the steps); the Mbar H term
+Measured (2 CPU threads, ~40 s with the build): dh_sim 8.28 +- 0.26 mm against dh_pred 8.55 mm (ratio
+0.969; 0.956 without the pressure gauge of kelvin_force.py, which took 2.4x the steps); the Mbar H term
 alone predicts 2.4 mm. Before the normal traction was in
 the Kelvin force (kelvin_force.py) the same scene settled at 4.2 mm against 11.9 (ratio 0.35): the
 SPH body force alone makes only the Mbar H part (4.8 mm predicted there, ratio 0.87). The traction
@@ -36,8 +36,8 @@ WINDOW, EVERY = 0.5, 0.05  # s: 11 snapshots
 #   +0.5 mm (6 %) on the mound it makes (dh_up 8.6 mm against dh_full 8.2).
 # - noise: the DFSPH noise floor of a pool under ~40 g at the floor (v_rms ~ 2 cm/s) scatters the
 #   mound by 0.2 mm between snapshots (2.5 %); the density solve's tolerance is 5e-4.
-# With the pressure gauge (docs/physics.md 6.6) the ratio is 0.986 (0.956 without it): 10 % is four
-# times the snapshot scatter from it.
+# With the pressure gauge (docs/physics.md 6.6) the ratio is 0.969 (0.956 without it): 10 % is about
+# three times the snapshot scatter (3 %) away from it.
 TOL = 0.10
 
 
@@ -79,7 +79,7 @@ def test_the_pool_is_settled_and_the_balance_is_uncapped(settled):
     assert abs(first["dh_sim"] - second["dh_sim"]) < 0.25 * dx, (first["dh_sim"], second["dh_sim"])
     assert ke[half:].mean() < 2.0 * ke[:half].mean() and ke.mean() < 3e-5, ke
     # the Kelvin force never reaches its cap (a capped force is not a gradient: no Bernoulli balance);
-    # and with the pressure gauge the largest non-pressure acceleration is the surface's (measured 5.0 g),
+    # and with the pressure gauge the largest non-pressure acceleration is the one near the surface (measured 6.5 g),
     # not the 40 g the pressure balances at the floor over the dipole (the time step follows it)
     a = np.linalg.norm(sim.p.a.to_numpy()[: sim.n], axis=1).max()
     assert a < 0.2 * sim.scene.magnetization.kelvin_force_max * 9.81, a / 9.81

@@ -38,16 +38,22 @@ There the pressure balances a Kelvin acceleration of 10-40 g, and as an explicit
 time step (0.25 sqrt(h / a): 1 ms). The pressure it leaves at the floor is stiff (k ~ 1 m^2/s^2),
 so only dropping the limit let the floor particles shake. The potential's part above its free-surface
 maximum C, (phi - C)+, vanishes on the whole free surface, so it is a pure pressure: the force is taken
-from min(phi, C), the same flow, the pressure lower by (phi - C)+. C is the largest potential of the
-particles without pressure or neighbours (the free surface, and spray: surface_potential). A bulk
-particle taken for surface only raises C, the safe side.
+from min(phi, C), the same flow, the pressure lower by (phi - C)+. C is the largest potential within h
+of the particles without pressure or neighbours (the free surface, and spray: surface_potential),
+so that no surface particle's force changes. A bulk particle taken for surface only raises C, the
+safe side.
 """
 import taichi as ti
 
 from .kernels import cubic_grad
 
 MU0 = 4e-7 * 3.141592653589793
-SURFACE_DENSITY = 0.97  # density ratio below which a particle counts as free surface (the top layer reads 0.6-0.9)
+SURFACE_DENSITY = 0.97  # below this density ratio a particle counts as free surface (the top layer reads 0.6-0.9)
+# The ceiling's rise per step, at most. A bulk particle under the magnet whose k touches 0 for a step
+# counts as surface and would lift the ceiling to the floor's potential (x25 on presets/live.toml) for
+# that step, and the acceleration limit with it (1 ms). 1.25 a step follows a magnet brought up
+# x1000 within 30 steps (~0.1 s); a falling ceiling follows at once.
+CAP_RISE = 1.25
 
 
 @ti.func
@@ -58,16 +64,31 @@ def _potential(h, chi, traction, up):
     return 0.5 * MU0 * chi * h.norm_sqr() + traction * (0.5 * MU0 * mu * mu)
 
 
+@ti.func
+def is_free_surface(p: ti.template(), i):
+    """No pressure after the last solve (k = 0), or too few neighbours (rho < SURFACE_DENSITY): the
+    free surface and spray, with bulk particles whose k touches 0 (the safe side: more, not fewer)."""
+    return p.k[i] <= 0.0 or p.rho[i] < SURFACE_DENSITY
+
+
 @ti.kernel
 def _surface_potential(p: ti.template(), H: ti.template(), chi: ti.f32, traction: ti.f32,
                        up: ti.types.vector(3, ti.f32), out: ti.template()):
-    """out[None] = the largest potential phi + psi on the free surface: over the particles that carry no
-    pressure (k = 0 after the last density solve) or lack neighbours (rho < SURFACE_DENSITY)."""
+    """out[None] <- the largest potential phi + psi within h of the free surface: over the particles
+    that carry no pressure (k = 0 after the last density solve) or lack neighbours
+    (is_free_surface) and their neighbours, rising by at most CAP_RISE a step from the last
+    value (out[None] itself; +inf after a reset)."""
     c = 0.0
     for i in range(p.nf[None]):
-        if p.k[i] <= 0.0 or p.rho[i] < SURFACE_DENSITY:
-            ti.atomic_max(c, _potential(H[i], chi, traction, up))
-    out[None] = c
+        if is_free_surface(p, i):
+            # the neighbours too: a surface particle's force is its neighbours' potential differences,
+            # so none of them may be capped (with the surface's own potential as the ceiling, the top
+            # layer lost its pull: tests/data/mound.toml kept no mound)
+            m = _potential(H[i], chi, traction, up)
+            for k in range(p.grid.nb_count[i]):
+                m = ti.max(m, _potential(H[p.grid.nb[i, k]], chi, traction, up))
+            ti.atomic_max(c, m)
+    out[None] = ti.min(c, out[None] * CAP_RISE)
 
 
 @ti.kernel

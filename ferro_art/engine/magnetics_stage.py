@@ -75,6 +75,7 @@ class MagneticsStage:
         """Forget the last solution (warm start) and the counters, as at t = 0."""
         self.solver.reset()
         self.h_ext_solved.fill(0.0)
+        self.potential_cap[None] = float("inf")  # no ceiling before the first step's (kelvin_force.py)
         self.calls = 0
         self.last_info: dict = {}
         self.unconverged = 0  # solves that did not reach tol

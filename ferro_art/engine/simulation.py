@@ -330,6 +330,7 @@ class Simulation:
                 snap[f"mag.{f}"] = getattr(m.solver, f).to_numpy()
             snap["mag.h_ext"] = m.h_ext.to_numpy()
             snap["mag.h_ext_solved"] = m.h_ext_solved.to_numpy()
+            snap["mag.potential_cap"] = np.float64(m.potential_cap[None])  # the pressure gauge's ceiling
             w = m.solver.warm_state()
             if w is not None:
                 snap["mag.warm_h"] = w["h"]
@@ -361,6 +362,8 @@ class Simulation:
                 getattr(m.solver, f).from_numpy(np.asarray(snap[f"mag.{f}"]))
             m.h_ext.from_numpy(np.asarray(snap["mag.h_ext"]))
             m.h_ext_solved.from_numpy(np.asarray(snap["mag.h_ext_solved"]))
+            if "mag.potential_cap" in snap:
+                m.potential_cap[None] = float(snap["mag.potential_cap"])
             m.solver._warm = None
             if "mag.warm_h" in snap:
                 m.solver.set_warm_start(snap["mag.warm_h"], snap.get("mag.warm_h_ext"))

@@ -187,7 +187,7 @@ SCHEMA = Section(
                 "pressure_gauge": Key(
                     "bool", True,
                     "let the pressure carry the Kelvin potential above its free-surface level: the same flow, but "
-                    "the time step follows the surface's forces, not the 10-40 g that pressure balances at the floor "
+                    "the time step follows the forces near the surface, not the 10-40 g that pressure balances at the floor "
                     "over a magnet (docs/physics.md 6.6)"),
             },
             "Magnetization solve and Kelvin force (used only when there are magnets).",

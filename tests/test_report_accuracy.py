@@ -88,9 +88,10 @@ def test_tolerance_error_shrinks_and_costs_iterations(report):
     assert runs[-1]["is_reference"]
     loose, preset = runs[0], runs[1]
     assert preset["is_default"]
-    # against the tight-tolerance reference: density error off by 9.5e-4 (tol 0.02) vs 1.3e-4 (tol 5e-4),
-    # pool level by 6.0 vs 2.6 um, median particle position by 0.094 vs 0.044 spacings
-    assert loose["density_error_diff"] > 3.0 * preset["density_error_diff"]
+    # against the tight-tolerance reference: density error off by 2.5e-3 (tol 0.02) vs 8.4e-4 (tol 5e-4)
+    # with the pressure gauge (issue 21; 9.5e-4 vs 1.3e-4 before it), pool level by 6.0 vs 2.6 um,
+    # median particle position by 0.094 vs 0.044 spacings
+    assert loose["density_error_diff"] > 2.0 * preset["density_error_diff"]
     assert loose["level_um"] > 1.5 * preset["level_um"]
     assert loose["position_median_dx"] > 1.5 * preset["position_median_dx"]
     assert loose["density_error"] > preset["density_error"]

@@ -28,6 +28,15 @@ A/B (98 against 141 ms; unloaded bench median 107 ms), after 2.0-2.6x from the s
 before that; against a 6x finer march step 674 of 230,400 pixels differ by more than 8 levels
 (624 then, 905 before the shortcuts).
 
+The live frame (issue 21: presets/live.toml at 320 x 180, grid 64, AA off; benchmarks/bench_render.py
+--live --baseline c6e6c31, both renderers in one process, frames interleaved, 2-core CPU at load
+1-2.5): 0.63-0.69 of the earlier frame's time (e.g. 18.6 against 27.6 ms, minimum of 40; 14.3 ms
+in a quiet moment), the picture the same (1 pixel of 57,600 one level off). The march's share:
+the last pass tones into the returned array; what depends on the camera only (each pixel
+centre's view of the box and its glass, the glass-edge mask) is cached until the camera or the
+light changes; rays skip the empty top of the box (they start where they come down to the
+highest occupied block), which was most of the block steps. The rest: fewer kernel launches.
+
 Every frame's parameters are one typed record (``params.FrameParams``).
 """
 import numpy as np

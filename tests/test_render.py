@@ -365,3 +365,20 @@ def test_camera_change_remakes_the_per_camera_caches(scene):
         assert np.mean(np.abs(a.astype(float) - b)) > 1.0  # the camera did move
     finally:
         r.aim(target)
+
+
+def test_swapped_config_reaches_the_frame_record(scene):
+    # the accuracy and budget studies swap ``renderer.cfg`` for one with another march step: the
+    # cached camera/look members must follow it (a stale cache once gave every march step the
+    # same image, and the study an error of 0)
+    import types
+
+    r, P = scene
+    base = r.cfg
+    try:
+        r.render_numpy(P, uniform_field(len(P), 1.5))
+        step0 = r._params()["step"]
+        r.cfg = types.SimpleNamespace(**{**vars(base), "march_step": 2.0 * float(base.march_step)})
+        assert math.isclose(r._params()["step"], 2.0 * step0, rel_tol=1e-9)
+    finally:
+        r.cfg = base

@@ -132,8 +132,10 @@ class Renderer:
 
     def _view_params(self):
         """The members of the frame record that only the camera and the look set (cached until
-        configure() or the camera changes)."""
-        if self._view is None:
+        configure(), the camera or the render config changes: a study may swap ``cfg`` directly)."""
+        key = (self.cfg, self.camera, self.spike_model, self.surface)  # held, compared by identity
+        if self._view is None or any(a is not b for a, b in zip(key, self._view_key)):
+            self._view_key = key
             cam = self.camera
             f, r, u = cam.basis()
             L = np.asarray(self.cfg.light_direction, float)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from taichi.lang import impl
 
+from ferro_art.engine import pool
 from ferro_art.run.pipeline import Pipeline
 from ferro_art.scene import load_preset
 
@@ -56,6 +57,16 @@ def test_reset_replays_the_same_frames_and_allocates_nothing(pipe):
     assert not np.array_equal(x1, fluid_start(pipe))
 
 
+def fresh_pipeline(scene):
+    """A Pipeline on fields of its own (not a gone one's from the core pool, engine/pool.py)."""
+    was = pool.REUSE
+    pool.REUSE = False
+    try:
+        return Pipeline(scene, arch="cpu")
+    finally:
+        pool.REUSE = was
+
+
 def fluid_start(pipe):
     from ferro_art.engine.simulation import fluid_positions
 
@@ -73,7 +84,7 @@ def test_reload_of_the_same_shape_matches_a_fresh_build(pipe):
     pipe.reset(new)
     assert _trees() == trees, "a same-shape reload allocated Taichi fields"
     x1, h1, im1 = _run(pipe)
-    fresh = Pipeline(new, arch="cpu")
+    fresh = fresh_pipeline(new)
     x2, h2, im2 = _run(fresh)
     assert np.array_equal(x1, x2) and np.array_equal(h1, h2)
     assert all(np.array_equal(a, b) for a, b in zip(im1, im2))
@@ -102,12 +113,47 @@ def test_more_fluid_within_the_capacity_reuses_the_fields(pipe):
     pipe.reset(deeper)
     assert _trees() == trees and pipe.sim.n == 2000 and pipe.sim.p.cap == 3200
     x1, h1, im1 = _run(pipe)
-    fresh = Pipeline(deeper, arch="cpu")
+    fresh = fresh_pipeline(deeper)
     x2, h2, im2 = _run(fresh)
     assert np.array_equal(x1, x2) and np.array_equal(h1, h2)
     assert all(np.array_equal(a, b) for a, b in zip(im1, im2))
     pipe.reset(_scene())
     assert pipe.sim.n == 1600 and pipe.sim.positions().shape == (1600, 3)
+
+
+def test_a_new_simulation_of_a_known_shape_takes_a_gone_ones_fields():
+    # the core pool (engine/pool.py): a Simulation built after one of the same shape is gone runs in
+    # its fields (no Taichi field allocated, so no kernel compiled) and steps exactly as a
+    # Simulation on fields of its own
+    import gc
+
+    from ferro_art.engine.simulation import Simulation
+
+    def run(sim, steps=6):
+        for _ in range(steps):
+            sim.step()
+        return sim.positions().copy(), sim.magnetic_field().copy()
+
+    old = Simulation(_scene(strength=0.9, position=[0.018, 0.021, -0.011]), arch="cpu")
+    run(old, 3)  # leaves its own state in the fields: the next one must not see it
+    del old
+    gc.collect()
+    trees, reused = _trees(), pool.STATS["reused"]
+    taken = Simulation(_scene(), arch="cpu")
+    assert pool.STATS["reused"] == reused + 1 and _trees() == trees, "the gone Simulation's fields were not reused"
+    pool.REUSE = False
+    try:
+        own = Simulation(_scene(), arch="cpu")
+    finally:
+        pool.REUSE = True
+    assert _trees() > trees and own.p is not taken.p
+    x1, h1 = run(taken)
+    x2, h2 = run(own)
+    assert np.array_equal(x1, x2) and np.array_equal(h1, h2)
+    assert not np.array_equal(x1, fluid_start(taken))  # and they moved
+    # two live Simulations of one shape never share fields
+    other = Simulation(_scene(), arch="cpu")
+    assert other.p is not taken.p and other.p is not own.p
 
 
 def test_capacity_leaves_the_results_unchanged():

@@ -382,3 +382,42 @@ def test_swapped_config_reaches_the_frame_record(scene):
         assert math.isclose(r._params()["step"], 2.0 * step0, rel_tol=1e-9)
     finally:
         r.cfg = base
+
+
+def test_a_new_renderer_of_a_known_shape_takes_a_gone_ones_fields(scene):
+    # the core pool (engine/pool.py): a Renderer built after one of the same shape is gone draws in
+    # its fields (no kernel compiled again) and gives the frames of a Renderer on fields of its own
+    import gc
+
+    from taichi.lang import impl
+
+    from ferro_art.engine import pool as core_pool
+
+    _, P = scene
+    material = dict(rest_density=RHO, outer_density=RHO_AIR, surface_tension=SIGMA, susceptibility=CHI)
+    spikes_cfg = dict(enabled=True, beta=0.3, pattern="auto", square_above=3.0,
+                      wavelength_exponent=0.25, time_constant=0.05, hysteresis=0.1)
+
+    def make():
+        return Renderer(render_cfg(width=96, height=64), (L, L, L), len(P), sp.spike_model(material, spikes_cfg, G),
+                        particle_spacing=S)
+
+    def frames(r, ratios=(1.5, 2.0, 1.2)):
+        return [r.render_numpy(P, uniform_field(len(P), q), dt=0.02) for q in ratios]
+
+    old = make()
+    frames(old, (2.5, 2.5))  # leaves its spikes and camera in the fields
+    del old
+    gc.collect()
+    trees, reused = impl.get_runtime().prog.get_snode_tree_size(), core_pool.STATS["reused"]
+    taken = make()
+    assert core_pool.STATS["reused"] == reused + 1 and impl.get_runtime().prog.get_snode_tree_size() == trees
+    core_pool.REUSE = False
+    try:
+        own = make()
+    finally:
+        core_pool.REUSE = True
+    assert own.surface is not taken.surface
+    a, b = frames(taken), frames(own)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert np.mean(np.abs(a[0].astype(float) - a[1])) > 0.1  # the spikes grew: the frames differ

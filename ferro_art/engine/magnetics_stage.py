@@ -17,6 +17,7 @@ time of its parts in ``timings`` (seconds; keys ``h_ext``, ``solve``, ``products
 ``cpu_timings``: on a shared machine the CPU time of a stage is steadier than its wall time.
 """
 import time
+import weakref
 
 import numpy as np
 import taichi as ti
@@ -40,11 +41,10 @@ from .magnets import MagnetSet
 
 
 class MagneticsStage:
-    def __init__(self, sim):
-        s = sim.scene
-        self.sim = sim
+    def __init__(self, p, s):
+        self._owner = None  # the Simulation stepping it (bind)
         self.magnets = MagnetSet(max(1, len(s.magnets)))
-        cap = sim.p.cap  # sized for the capacity: a scene with fewer particles reuses them
+        cap = p.cap  # sized for the capacity: a scene with fewer particles reuses them
         self.h_ext = ti.Vector.field(3, ti.f32, cap)
         self.h_ext_solved = ti.Vector.field(3, ti.f32, cap)  # H_ext that the current H was solved with
         self.solver = MagnetizationSolver(cap)
@@ -53,6 +53,14 @@ class MagneticsStage:
         self.cpu_timings: dict = {}
         self.configure(s)
         self.reset()
+
+    def bind(self, sim):
+        """Step for ``sim`` (held weakly: the stage outlives it in the core pool, simulation.py)."""
+        self._owner = weakref.ref(sim)
+
+    @property
+    def sim(self):
+        return self._owner()
 
     def configure(self, s):
         """The scene's magnetics values (no field allocated)."""

@@ -21,7 +21,7 @@ import taichi as ti
 
 from ..scene import count_fluid_particles, lattice_counts, load_preset
 from ..scene.animation import magnet_states
-from . import backend
+from . import backend, pool
 from .boundary import CLAMP_MARGIN, calibrate_boundary, drift_and_contain
 from .density import compute_density
 from .forces import force_stages
@@ -120,28 +120,36 @@ class Simulation:
         xf = fluid_positions(s)
         self.n = len(xf)
         self.capacity = fluid_capacity(s)
-        pad = self.h
-        # every Taichi field of the scene is allocated here, once: reset() and a reload of a scene
-        # of the same shape (state_shape) write into them, so the kernels compiled for these
-        # fields are reused (a new field instance would compile every kernel again: ~2-20 s)
-        # DFSPH: the steepened wall map (walls.py); WCSPH, explicit, integrates the steep map with an
-        # energy error at impacts (measured: +5 % of the potential energy in a dam break) and takes the plain image
-        self.p = p = Particles(self.capacity, dx, self.h, s.material.rest_density, self.size, pad, steep_walls=s.solver.pressure == "dfsph")
-        if s.solver.pressure == "dfsph":
-            from .pressure_dfsph import DFSPH as Solver
-        else:
-            from .pressure_wcsph import WCSPH as Solver
-        self.pressure = Solver(p, s)
-        self.magnetics = None
-        if s.magnets:  # only a scene with magnets pays for magnetics (compile and run)
-            from .magnetics_stage import MagneticsStage
-
-            self.magnetics = MagneticsStage(self)
+        # every Taichi field of the scene is allocated once, in a core: reset() and a reload of a
+        # scene of the same shape (state_shape) write into them, and so does the next Simulation of
+        # this shape once this one is gone (pool.py), so the kernels compiled for these fields are
+        # reused (a new field instance would compile every kernel again: ~2-20 s)
+        core = pool.acquire(self, pool.core_key("simulation", self.shape, self.capacity), lambda: self._build_core(s))
+        self.p, self.pressure, self.magnetics = core
+        if self.magnetics is not None:
+            self.magnetics.bind(self)  # weakly: the core must not keep this Simulation alive
         self.size_vec = ti.Vector(list(map(float, self.size)))
         self.profile = False  # benchmarks set True: per-stage times in self.timings (seconds, summed)
         self.resets = 0
         self._configure(s)
         self._initial_state(xf)
+
+    def _build_core(self, s):
+        """Allocate the fields: (Particles, pressure solver, magnetics stage or None)."""
+        # DFSPH: the steepened wall map (walls.py); WCSPH, explicit, integrates the steep map with an
+        # energy error at impacts (measured: +5 % of the potential energy in a dam break) and takes the plain image
+        p = Particles(self.capacity, s.particles.spacing, self.h, s.material.rest_density, self.size, self.h,
+                      steep_walls=s.solver.pressure == "dfsph")
+        if s.solver.pressure == "dfsph":
+            from .pressure_dfsph import DFSPH as Solver
+        else:
+            from .pressure_wcsph import WCSPH as Solver
+        magnetics = None
+        if s.magnets:  # only a scene with magnets pays for magnetics (compile and run)
+            from .magnetics_stage import MagneticsStage
+
+            magnetics = MagneticsStage(p, s)
+        return p, Solver(p, s), magnetics
 
     def _configure(self, s):
         """The scene's values (no field is allocated): forces, gravity, solver settings."""

@@ -17,6 +17,7 @@ import numpy as np
 import taichi as ti
 
 from .. import spikes as sp
+from ..engine import pool
 from .camera import auto_camera
 from .raymarch import RayMarcher
 from .spike_grid import SpikeGrid
@@ -119,9 +120,19 @@ class Renderer:
         self._view = None
         # flatten: SPH noise on a still pool takes the wide field's level (surface.py); the heap,
         # spikes and droplets keep the fine one (still pool 0.045 -> 0.029 spacings RMS)
-        self.surface = SurfaceGrid(self.size, int(self.cfg.grid), spacing, self.smoothing, flatten=FLATTEN)
-        self.spike_grid = SpikeGrid(self.surface, self.spike_model or _NO_SPIKES)
-        self.marcher = RayMarcher(self.surface, self.spike_grid, self.width, self.height) if self.with_marcher else None
+        # the fields live in a core that the next Renderer of this shape takes once this one is
+        # gone (engine/pool.py): its kernels are then not compiled again
+        key = pool.core_key("renderer", tuple(float(c) for c in self.size), int(self.cfg.grid), float(spacing),
+                            self.smoothing, FLATTEN, self.width, self.height, self.with_marcher)
+        self.surface, self.spike_grid, self.marcher = pool.acquire(self, key, self._build_core)
+        self.spike_grid.configure(self.spike_model or _NO_SPIKES)
+        self.spike_grid.reset()
+
+    def _build_core(self):
+        surface = SurfaceGrid(self.size, int(self.cfg.grid), self.spacing, self.smoothing, flatten=FLATTEN)
+        spike_grid = SpikeGrid(surface, self.spike_model or _NO_SPIKES)
+        marcher = RayMarcher(surface, spike_grid, self.width, self.height) if self.with_marcher else None
+        return surface, spike_grid, marcher
 
     def _setup_camera(self, target_guess):
         target = self.cfg.camera_target

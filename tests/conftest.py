@@ -158,3 +158,14 @@ def cached_clip(tmp_path_factory, taichi_cpu):
     cache = d / "cache"
     simulate_to_cache(scene, preset, cache, CLIP_FRAMES, CLIP_FPS, arch="cpu", progress=False, health=False)
     return preset, cache, ref
+
+
+def pytest_terminal_summary(terminalreporter):
+    """How often a Simulation or Renderer took a gone one's fields instead of compiling anew
+    (ferro_art/engine/pool.py): the suite's time is mostly Taichi compiling."""
+    import sys
+
+    pool = sys.modules.get("ferro_art.engine.pool")
+    if pool is not None:
+        terminalreporter.write_line(f"ferro-art core pool: {pool.STATS['built']} cores built, "
+                                    f"{pool.STATS['reused']} reused (in this process)")

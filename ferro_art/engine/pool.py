@@ -7,15 +7,17 @@ tests/test_render.py). A *core* (the fields and the objects that own them) is th
 when its owner is gone (its finalizer ran), to the next owner of the same key, which configures
 and resets it as a reload would. Two live owners never share a core.
 
-``REUSE`` False: every owner allocates its own (what a test compares a reused core against).
+``REUSE`` False: every owner allocates its own (what a test compares a reused core against);
+``FERRO_ART_REUSE_CORES=0`` in the environment starts a process with it False (to measure the pool).
 """
 import gc
+import os
 import threading
 import weakref
 
 import taichi as ti
 
-REUSE = True
+REUSE = os.environ.get("FERRO_ART_REUSE_CORES", "1") != "0"
 STATS = {"built": 0, "reused": 0}  # cores allocated / taken from a pool since the process started
 
 _LOCK = threading.RLock()  # re-entrant: a collection inside it may run a finalizer (_release)

@@ -19,6 +19,13 @@ solve that diverges at every step while the capped Kelvin force keeps the state 
 - **magnetization**: ``UNCONVERGED_SOLVES`` consecutive magnetization solves that did not reach
   their tolerance (a diverging fixed point, GMRES at max_iter): the Kelvin force then comes from a
   wrong field.
+- **neighbours**: a step whose neighbour build dropped neighbours from full lists (more than
+  ``particles.max_neighbours`` within h; engine/neighbours.py). Truncated lists give wrong densities
+  and forces, silently; the warning names the count and the value of ``particles.max_neighbours``
+  that would have held the largest list (or says that the fluid is compressed beyond any list).
+  The lists are not grown during a run: a new width is a new field and every kernel compiled again
+  (seconds, mid-show); a preset value is loaded once, and overflow means the fluid is compressed far
+  past rest anyway, which the pressure solve should not allow.
 
 Each kind is reported once, the first time it trips (time, value, bound). The checks read what the
 engine already computed (``sim.stats``, one copy of the velocities per frame), so a frame costs
@@ -39,6 +46,8 @@ SPEED_SAFETY = 4.0  # on v_ref: a jet tip outruns the free-fall speed (dam-break
 ENERGY_SAFETY = 2.0  # on the energy all sources could supply at most (SPH energy is not exactly conserved)
 SPEED_FLOOR = 0.5  # m/s: the least speed bound, for scenes where nothing supplies energy (zero gravity)
 UNCONVERGED_SOLVES = 10  # consecutive unconverged magnetization solves (every 4 steps: 40 steps)
+REST_NEIGHBOURS = 33.0  # neighbours within h = 2 spacings of fluid at rest: (4/3) pi 2^3 = 33.5, a lattice 32
+NEIGHBOUR_HEADROOM = 1.25  # the suggested list width: the largest count found, plus this share, in 16s
 G0 = 9.81  # kelvin_force_max is in units of this
 
 
@@ -53,7 +62,7 @@ class HealthError(SimulationError):
 
 @dataclass(frozen=True)
 class HealthWarning:
-    kind: str  # speed, kinetic_energy, magnetization
+    kind: str  # speed, kinetic_energy, magnetization, neighbours
     time: float  # simulated seconds when it first tripped
     value: float
     bound: float
@@ -65,6 +74,8 @@ class HealthWarning:
                 "magnetization": "unconverged magnetization solves in a row"}.get(self.kind, self.kind)
         if self.kind == "magnetization":
             msg = f"{int(self.value)} {what} (bound {int(self.bound)})"
+        elif self.kind == "neighbours":
+            msg = f"{int(self.value)} neighbours dropped from full lists (particles.max_neighbours = {int(self.bound)})"
         else:
             msg = f"{what} {self.value:.3g} {self.unit} above the bound {self.bound:.3g} {self.unit}"
         return f"health warning: t = {self.time:.4f} s: {msg}" + (f"; {self.detail}" if self.detail else "")
@@ -79,6 +90,7 @@ class HealthBounds:
     speed: float  # m/s
     kinetic_energy: float  # J
     unconverged_solves: int
+    max_neighbours: int = 80  # slots of a neighbour list (particles.max_neighbours)
     # what they are made of (for the messages and the tests)
     height: float = 0.0  # container extent along gravity, m
     length: float = 0.0  # longest container side, m (Kelvin)
@@ -99,7 +111,7 @@ class HealthBounds:
 
     def as_dict(self) -> dict:
         return {"speed": self.speed, "kinetic_energy": self.kinetic_energy,
-                "unconverged_solves": self.unconverged_solves}
+                "unconverged_solves": self.unconverged_solves, "max_neighbours": self.max_neighbours}
 
 
 def _free_area(scene) -> float:
@@ -165,9 +177,22 @@ def health_bounds(scene, n_particles: int | None = None) -> HealthBounds:
     return HealthBounds(
         speed=max(SPEED_SAFETY * v_ref, SPEED_FLOOR),
         kinetic_energy=ENERGY_SAFETY * (mass * (g * height + a_cap * length) + surface) + 0.5 * mass * SPEED_FLOOR**2,
-        unconverged_solves=UNCONVERGED_SOLVES,
+        unconverged_solves=UNCONVERGED_SOLVES, max_neighbours=int(scene.particles.max_neighbours),
         height=height, length=length, gravity=g, a_cap=a_cap, mass=mass, surface_release=surface, v_ref=v_ref,
     )
+
+
+def neighbour_advice(most: int) -> str:
+    """What to change when a list of ``particles.max_neighbours`` slots was too short for ``most``."""
+    from ..scene.schema import SCHEMA
+
+    hi = int(SCHEMA.keys["particles"].keys["max_neighbours"].hi)
+    want = 16 * math.ceil(NEIGHBOUR_HEADROOM * most / 16)
+    squeeze = f"the fluid there is compressed ~{most / REST_NEIGHBOURS:.1f}x (rest: ~{REST_NEIGHBOURS:.0f} neighbours)"
+    if want <= hi:
+        return f"set particles.max_neighbours = {want} in the preset; {squeeze}"
+    return (f"{squeeze}, more than particles.max_neighbours (at most {hi}) can hold: find what presses it "
+            "(overlapping fluid blocks, a magnet, solver.max_density_error)")
 
 
 @dataclass
@@ -175,6 +200,8 @@ class _Peaks:
     speed: float = 0.0
     kinetic_energy: float = 0.0
     unconverged_run: int = 0
+    neighbour_overflow_steps: int = 0  # steps whose lists dropped neighbours
+    neighbour_max: int = 0  # the largest neighbour count a list needed
 
 
 class HealthMonitor:
@@ -185,7 +212,7 @@ class HealthMonitor:
     that are new (each kind once); ``warnings`` keeps them all, ``on_warning(w)`` is called for each.
     """
 
-    KINDS = ("speed", "kinetic_energy", "magnetization")
+    KINDS = ("speed", "kinetic_energy", "magnetization", "neighbours")
 
     def __init__(self, scene, n_particles: int | None = None, on_warning=None):
         self.on_warning = on_warning
@@ -206,6 +233,7 @@ class HealthMonitor:
         self._unconv = 0  # magnetics.unconverged seen last
         self._solves = 0  # solves seen last
         self._run = 0  # unconverged solves in a row (a lower bound when observed once per frame)
+        self._nb_steps = 0  # sim.neighbour_overflow_steps seen last
 
     @property
     def ok(self) -> bool:
@@ -259,6 +287,30 @@ class HealthMonitor:
             return self._trip("magnetization", sim.time, self._run, self.bounds.unconverged_solves, "solves", detail)
         return []
 
+    def _neighbours(self, sim) -> list:
+        """The neighbour lists' overflow: of the last step (``sim.stats``) and, for a monitor that looks
+        once a frame, of the steps between (the Simulation's counters since its reset)."""
+        st = sim.stats
+        dropped = int(getattr(st, "neighbour_overflow", 0))
+        steps = int(getattr(sim, "neighbour_overflow_steps", 0))
+        if steps < self._nb_steps:
+            self._nb_steps = 0  # the simulation was reset
+        new_steps = steps - self._nb_steps
+        self._nb_steps = steps
+        if dropped <= 0 and new_steps <= 0:
+            return []
+        most = max(int(getattr(st, "neighbour_max", 0)), int(getattr(sim, "neighbour_max_worst", 0)))
+        p = self.peaks
+        p.neighbour_overflow_steps += new_steps if new_steps > 0 else 1  # 0: a stats-only stand-in
+        p.neighbour_max = max(p.neighbour_max, most)
+        if dropped > 0:
+            where = f"{int(getattr(st, 'neighbour_overflow_particles', 0))} particles with more than {self.bounds.max_neighbours}"
+        else:  # a step between two looks: its counts are gone, the worst is kept
+            dropped = int(getattr(sim, "neighbour_overflow_worst", 0))
+            where = f"in {new_steps} step(s) since the last check, the worst shown"
+        return self._trip("neighbours", sim.time, dropped, self.bounds.max_neighbours, "neighbours",
+                          f"{where}, the most {most}; " + neighbour_advice(most))
+
     def observe_step(self, sim) -> list:
         """After one step: the step's max speed (``sim.stats.max_speed``) and the magnetization
         solve. No copy of any field."""
@@ -266,7 +318,7 @@ class HealthMonitor:
             self._restart_counters()
         self._last_time = sim.time
         new = self._speed(sim, float(sim.stats.max_speed))
-        return new + self._magnetization(sim)
+        return new + self._magnetization(sim) + self._neighbours(sim)
 
     def check(self, sim) -> list:
         """Once per output frame: :meth:`observe_step` plus the speed and kinetic energy now."""
@@ -294,6 +346,8 @@ class HealthMonitor:
             peaks += f", max KE {p.kinetic_energy:.3g} of {b.kinetic_energy:.3g} J"
         if self.scene.magnets:
             peaks += f", unconverged in a row {p.unconverged_run} of {b.unconverged_solves}"
+        if p.neighbour_overflow_steps:
+            peaks += f", neighbour lists overflowed in {p.neighbour_overflow_steps} step(s), the most {p.neighbour_max} of {b.max_neighbours}"
         if self.ok:
             return f"health: ok ({peaks})"
         return f"health: {len(self.warnings)} warning(s): {', '.join(w.kind for w in self.warnings)} ({peaks})"
@@ -303,4 +357,6 @@ class HealthMonitor:
         return {"ok": self.ok, "warnings": [w.as_dict() for w in self.warnings],
                 "bounds": self.bounds.as_dict(),
                 "peaks": {"speed": _num(self.peaks.speed), "kinetic_energy": _num(self.peaks.kinetic_energy),
-                          "unconverged_run": self.peaks.unconverged_run}}
+                          "unconverged_run": self.peaks.unconverged_run,
+                          "neighbour_overflow_steps": self.peaks.neighbour_overflow_steps,
+                          "neighbour_max": self.peaks.neighbour_max}}

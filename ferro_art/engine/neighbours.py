@@ -6,18 +6,27 @@ parallel prefix sum runs only on CUDA/Vulkan), scatter, then sort each cell's sh
 particle index so that every later sum runs in the same order on every run (determinism on a
 multi-threaded CPU, where atomic ranks come in any order). Finally each fluid particle stores its
 neighbour list once per step; all solver passes reuse it. The walls are not particles (walls.py).
+
+The list has ``max_neighbours`` slots a particle (the preset's ``particles.max_neighbours``, a
+compile-time constant: the field shapes and the kernels depend on it). Fluid at rest has ~33
+neighbours within h = 2 spacings; a particle with more than the slots (fluid compressed ~2.4x at
+the default 80) keeps a truncated list. That is never silent: each build counts the neighbours
+dropped, the particles that lost some and the largest count found (``overflow``, ``overflowed``,
+``worst``); the step reads them back with its speed reductions (timestep.py) into its stats, and
+the health monitor warns with the value that would have held them (engine/health.py).
 """
 
 import numpy as np
 import taichi as ti
 
-MAX_NEIGHBOURS = 80
+MAX_NEIGHBOURS = 80  # the default of particles.max_neighbours (scene/schema.py)
 
 
 @ti.data_oriented
 class NeighbourGrid:
-    def __init__(self, lo, hi, h: float, n_total: int, n_query: int):
+    def __init__(self, lo, hi, h: float, n_total: int, n_query: int, max_neighbours: int = MAX_NEIGHBOURS):
         self.h = float(h)
+        self.max_nb = int(max_neighbours)  # a Python int: a compile-time constant in the kernels
         self.lo = ti.Vector([float(c) for c in lo])
         dims = [max(1, int(np.ceil((hi[a] - lo[a]) / h))) for a in range(3)]
         self.dims = ti.Vector(dims)
@@ -30,8 +39,12 @@ class NeighbourGrid:
         self.sorted = ti.field(ti.i32, n_total)
         self.x_sorted = ti.Vector.field(3, ti.f32, n_total)  # positions in cell order: the list search reads them in a row
         self.nb_count = ti.field(ti.i32, n_query)
-        self.nb = ti.field(ti.i32, (n_query, MAX_NEIGHBOURS))
+        self.nb = ti.field(ti.i32, (n_query, self.max_nb))
+        # the last build's truncation, reset by each build: neighbours dropped, particles that lost
+        # some, and the largest neighbour count among them (what max_nb would have had to be)
         self.overflow = ti.field(ti.i32, ())
+        self.overflowed = ti.field(ti.i32, ())
+        self.worst = ti.field(ti.i32, ())
 
     @ti.func
     def cell_coord(self, p):
@@ -47,6 +60,8 @@ class NeighbourGrid:
         for c in range(self.n_cells):
             self.cell_count[c] = 0
         self.overflow[None] = 0  # this build's dropped neighbours
+        self.overflowed[None] = 0
+        self.worst[None] = 0
         for i in range(m):
             c = self.cell_index(self.cell_coord(x[i]))
             self.cell_of[i] = c
@@ -102,13 +117,16 @@ class NeighbourGrid:
                             for k in range(self.cell_start[c], self.cell_start[c + 1]):
                                 j = self.sorted[k]
                                 if j != i and (xi - self.x_sorted[k]).norm_sqr() < h2:
-                                    self.nb[i, ti.min(cnt, MAX_NEIGHBOURS - 1)] = j
+                                    self.nb[i, ti.min(cnt, self.max_nb - 1)] = j
                                     cnt += 1
-            if cnt > MAX_NEIGHBOURS:
-                self.overflow[None] += cnt - MAX_NEIGHBOURS
-                # the last slot was overwritten by the later ones: keep the list's first MAX - 1 and the
-                # last found (a truncated list is already wrong; it is counted, and issue 22 reports it)
-            self.nb_count[i] = ti.min(cnt, MAX_NEIGHBOURS)
+            if cnt > self.max_nb:
+                # the last slot was overwritten by the later ones: keep the list's first max_nb - 1 and the
+                # last found (a truncated list is already wrong; it is counted and the step reports it).
+                # Three atomics, only for a particle that overflowed, after the loops (the rule above)
+                self.overflow[None] += cnt - self.max_nb
+                self.overflowed[None] += 1
+                ti.atomic_max(self.worst[None], cnt)
+            self.nb_count[i] = ti.min(cnt, self.max_nb)
 
     @ti.kernel
     def _build(self, x: ti.template(), n: ti.i32):

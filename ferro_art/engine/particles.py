@@ -12,13 +12,14 @@ Densities are stored as the ratio rho / rho0 (O(1) numbers in f32); volumes in m
 
 import taichi as ti
 
-from .neighbours import NeighbourGrid
+from .neighbours import MAX_NEIGHBOURS, NeighbourGrid
 from .walls import Walls
 
 
 @ti.data_oriented
 class Particles:
-    def __init__(self, capacity: int, spacing: float, h: float, rest_density: float, size, pad: float, steep_walls: bool = True):
+    def __init__(self, capacity: int, spacing: float, h: float, rest_density: float, size, pad: float, steep_walls: bool = True,
+                 max_neighbours: int = MAX_NEIGHBOURS):
         self.cap = int(capacity)
         self.spacing = float(spacing)
         self.h = float(h)
@@ -38,7 +39,7 @@ class Particles:
         self.s = ti.field(ti.f32, nf)  # solver residual scratch
         self.normal = vec(nf)  # Akinci 2013 surface normal (scaled by h)
         self.walls = Walls(size, h, spacing, steep_walls)  # the box [0, size]
-        self.grid = NeighbourGrid([-pad] * 3, [float(c) + pad for c in size], h, n, nf)
+        self.grid = NeighbourGrid([-pad] * 3, [float(c) + pad for c in size], h, n, nf, max_neighbours)
         self.count = 0
 
     def set_count(self, n: int) -> None:

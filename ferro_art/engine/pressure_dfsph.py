@@ -23,7 +23,6 @@ makes them independent of thread order: same preset + seed -> the same iteration
 import taichi as ti
 
 from .kernels import cubic_grad
-from .neighbours import MAX_NEIGHBOURS
 
 FIXED = 1e9  # fixed-point scale for order-independent sums of residuals
 # Jacobi relaxation: the diagonal a_i neglects the coupling of neighbours through each other, and with
@@ -176,7 +175,7 @@ class DFSPH:
         self.p = p
         self.configure(scene)
         self.dv = ti.Vector.field(3, ti.f32, p.cap)
-        self.gw = ti.Vector.field(3, ti.f32, (p.cap, MAX_NEIGHBOURS))  # V_j grad W_ij per neighbour slot
+        self.gw = ti.Vector.field(3, ti.f32, (p.cap, p.grid.max_nb))  # V_j grad W_ij per neighbour slot
         self.gb = ti.Vector.field(3, ti.f32, p.cap)  # the walls' grad rho_w per particle
         self.nb_eff = ti.field(ti.f32, p.cap)  # neighbours, the walls' image counted
         self.last = {"density_iterations": 0, "divergence_iterations": 0, "density_error": 0.0}

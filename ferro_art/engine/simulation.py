@@ -26,6 +26,7 @@ from .boundary import CLAMP_MARGIN, calibrate_boundary, drift_and_contain
 from .density import compute_density
 from .forces import force_stages
 from .integrate import clear_and_gravity
+from .neighbours import MAX_NEIGHBOURS
 from .particles import Particles
 from .timestep import choose_dt, max_speed_and_acceleration
 
@@ -75,6 +76,11 @@ class StepStats:
     clamped: int = 0
     magnetization_iterations: int = 0
     magnetization_converged: bool = True
+    # this step's neighbour build (neighbours.py): neighbours dropped from full lists, the particles
+    # that lost some, and the largest neighbour count among them (0, 0, 0: nothing truncated)
+    neighbour_overflow: int = 0
+    neighbour_overflow_particles: int = 0
+    neighbour_max: int = 0
 
 
 def state_shape(scene) -> tuple:
@@ -87,13 +93,17 @@ def state_shape(scene) -> tuple:
     magnets, material constants but rho0, solver tolerances, seed) are set by reset().
     """
     s = scene
-    return (
+    shape = (
         ("container", tuple(float(c) for c in s.container.size)),
         ("spacing", float(s.particles.spacing)),
         ("rest_density", float(s.material.rest_density)),
         ("pressure", s.solver.pressure),
         ("magnets", len(s.magnets)),
     )
+    m = int(s.particles.max_neighbours)
+    # the neighbour lists' width, named only when not the default: the shapes (and the frame caches'
+    # snapshots) of scenes from before the key stay what they were
+    return shape + ((("max_neighbours", m),) if m != MAX_NEIGHBOURS else ())
 
 
 def fluid_capacity(scene) -> int:
@@ -102,7 +112,11 @@ def fluid_capacity(scene) -> int:
 
 
 def _shape_diff(a, b) -> str:
-    return ", ".join(f"{k}: {va!r} -> {vb!r}" for (k, va), (_, vb) in zip(a, b) if va != vb) or "same shape"
+    da, db = dict(a), dict(b)
+    default = {"max_neighbours": MAX_NEIGHBOURS}  # left out of a shape at its default
+    keys = list(da) + [k for k in db if k not in da]
+    pairs = [(k, da.get(k, default.get(k)), db.get(k, default.get(k))) for k in keys]
+    return ", ".join(f"{k}: {va!r} -> {vb!r}" for k, va, vb in pairs if va != vb) or "same shape"
 
 
 class Simulation:
@@ -126,7 +140,8 @@ class Simulation:
         # fields are reused (a new field instance would compile every kernel again: ~2-20 s)
         # DFSPH: the steepened wall map (walls.py); WCSPH, explicit, integrates the steep map with an
         # energy error at impacts (measured: +5 % of the potential energy in a dam break) and takes the plain image
-        self.p = p = Particles(self.capacity, dx, self.h, s.material.rest_density, self.size, pad, steep_walls=s.solver.pressure == "dfsph")
+        self.p = p = Particles(self.capacity, dx, self.h, s.material.rest_density, self.size, pad, steep_walls=s.solver.pressure == "dfsph",
+                               max_neighbours=s.particles.max_neighbours)
         if s.solver.pressure == "dfsph":
             from .pressure_dfsph import DFSPH as Solver
         else:
@@ -183,6 +198,11 @@ class Simulation:
         self.stats = StepStats()
         self.stage_stats: dict = {}  # each force stage's own stats of the last step, by name
         self.clamped_worst = 0  # most particles the container clamp caught in one step since the reset
+        # neighbour truncation since the reset: steps that dropped any, and the largest count a list
+        # needed (a monitor looking once a frame sees the steps between its looks through these)
+        self.neighbour_overflow_steps = 0
+        self.neighbour_overflow_worst = 0  # most neighbours dropped in one step
+        self.neighbour_max_worst = 0
         self.wall_seconds = 0.0
         self.timings: dict = {}
 
@@ -248,7 +268,12 @@ class Simulation:
 
     def _choose_dt(self, max_dt):
         s, st = self.scene, self.stats
-        vmax, amax, bad = max_speed_and_acceleration(self.p)
+        vmax, amax, bad, dropped, lost, most = max_speed_and_acceleration(self.p)
+        st.neighbour_overflow, st.neighbour_overflow_particles, st.neighbour_max = int(dropped), int(lost), int(most)
+        if dropped > 0:
+            self.neighbour_overflow_steps += 1
+            self.neighbour_overflow_worst = max(self.neighbour_overflow_worst, st.neighbour_overflow)
+            self.neighbour_max_worst = max(self.neighbour_max_worst, st.neighbour_max)
         if bad > 0:
             raise SimulationError(f"t = {self.time:.5f} s, step {self.steps}: {int(bad)} particles have NaN/Inf state; stopping")
         vmax, amax = float(vmax), float(amax)  # Python floats: dt and time stay float64, never float32
@@ -323,6 +348,8 @@ class Simulation:
         snap["walls.gamma"] = np.float64(p.walls.gamma[None])
         meta = dict(n=self.n, time=self.time, steps=self.steps, dt=self.dt, dt_free=self.dt_free,
                     clamped_worst=self.clamped_worst, shape=repr(self.shape),
+                    neighbour_overflow_steps=self.neighbour_overflow_steps,
+                    neighbour_overflow_worst=self.neighbour_overflow_worst, neighbour_max_worst=self.neighbour_max_worst,
                     warm_dt=getattr(self.pressure, "warm_dt", lambda: None)())
         m = self.magnetics
         if m is not None:
@@ -354,6 +381,9 @@ class Simulation:
         self.time, self.steps = float(meta["time"]), int(meta["steps"])
         self.dt, self.dt_free = float(meta["dt"]), float(meta["dt_free"])
         self.clamped_worst = int(meta["clamped_worst"])
+        self.neighbour_overflow_steps = int(meta.get("neighbour_overflow_steps", 0))
+        self.neighbour_overflow_worst = int(meta.get("neighbour_overflow_worst", 0))
+        self.neighbour_max_worst = int(meta.get("neighbour_max_worst", 0))
         if meta.get("warm_dt") is not None and hasattr(self.pressure, "set_warm_dt"):
             self.pressure.set_warm_dt(tuple(meta["warm_dt"]))
         m = self.magnetics

@@ -9,6 +9,7 @@
 - sound (WCSPH): dt <= cfl * h / (c + v_max)
 - the preset's max_dt.
 Also the place where NaN/Inf is detected: the reductions see every velocity and acceleration.
+The step's one read-back: the neighbour build's overflow counters come back in the same vector.
 """
 import math
 
@@ -16,8 +17,10 @@ import taichi as ti
 
 
 @ti.kernel
-def max_speed_and_acceleration(p: ti.template()) -> ti.types.vector(3, ti.f32):
-    """(max |v|, max |a|, count of non-finite values) over fluid particles."""
+def max_speed_and_acceleration(p: ti.template()) -> ti.types.vector(6, ti.f32):
+    """(max |v|, max |a|, count of non-finite values) over fluid particles, then this step's neighbour
+    build: (neighbours dropped, particles that lost some, their largest count). Folded in here so the
+    step still waits for the device once; the counts are exact in f32 up to 2^24."""
     vmax = 0.0
     amax = 0.0
     bad = 0.0
@@ -30,7 +33,9 @@ def max_speed_and_acceleration(p: ti.template()) -> ti.types.vector(3, ti.f32):
         else:
             ti.atomic_max(vmax, ti.sqrt(v2))
             ti.atomic_max(amax, ti.sqrt(a2))
-    return ti.Vector([vmax, amax, bad])
+    g = p.grid
+    return ti.Vector([vmax, amax, bad, ti.cast(g.overflow[None], ti.f32), ti.cast(g.overflowed[None], ti.f32),
+                      ti.cast(g.worst[None], ti.f32)])
 
 
 def choose_dt(solver, material, h, dx, vmax, amax, extra=None):

@@ -129,6 +129,7 @@ SCHEMA = Section(
                 "jitter": Key("float", 0.0, "random initial displacement, in units of spacing", lo=0.0, hi=0.5),
                 "max_count": Key("int", 200_000, "refuse scenes with more fluid particles than this", lo=1, hi=10_000_000),
                 "capacity": Key("int", 0, "fluid particles the engine's fields are sized for (0 or less than the scene's count: that count); live: a reload or a show preset with up to this many particles (same container and spacing) reuses the compiled kernels instead of building", lo=0, hi=10_000_000),
+                "max_neighbours": Key("int", 80, "slots of each particle's neighbour list; fluid at rest has ~33 neighbours (h = 2 spacings), so 80 holds fluid compressed ~2.4x. A particle with more keeps a truncated list: counted in the step's stats, a health warning that names the value to set here (simulate --strict stops). Memory: 16 bytes per slot and particle; a new value builds the engine anew (live: a compile)", lo=40, hi=512),
             },
             "Particle discretisation.",
         ),

@@ -141,6 +141,7 @@ def test_a_monitor_that_looks_once_a_frame_sees_an_overflow_between_its_looks():
     assert "1 step(s) since the last check" in str(new[0]) and "set particles.max_neighbours = 128" in str(new[0])
     sim.step(dropped=500, particles=40, most=120)
     assert mon.observe_step(sim) == []  # each kind once
+    assert mon.observe_step(sim) == []  # a second look at the same step (offline: check() at a frame's end)
     assert mon.peaks.neighbour_overflow_steps == 2 and mon.peaks.neighbour_max == 120
     assert "the most 120 of 80" in mon.summary()
 

@@ -292,16 +292,21 @@ class HealthMonitor:
         once a frame, of the steps between (the Simulation's counters since its reset)."""
         st = sim.stats
         dropped = int(getattr(st, "neighbour_overflow", 0))
-        steps = int(getattr(sim, "neighbour_overflow_steps", 0))
-        if steps < self._nb_steps:
-            self._nb_steps = 0  # the simulation was reset
-        new_steps = steps - self._nb_steps
-        self._nb_steps = steps
-        if dropped <= 0 and new_steps <= 0:
+        if hasattr(sim, "neighbour_overflow_steps"):
+            # the counter, not the stats, says whether there is anything new: offline looks after each
+            # step and again at the frame's end (check), at the same step
+            steps = int(sim.neighbour_overflow_steps)
+            if steps < self._nb_steps:
+                self._nb_steps = 0  # the simulation was reset
+            new_steps = steps - self._nb_steps
+            self._nb_steps = steps
+        else:
+            new_steps = int(dropped > 0)  # a stand-in with the step's stats only: each look is a step
+        if new_steps <= 0:
             return []
         most = max(int(getattr(st, "neighbour_max", 0)), int(getattr(sim, "neighbour_max_worst", 0)))
         p = self.peaks
-        p.neighbour_overflow_steps += new_steps if new_steps > 0 else 1  # 0: a stats-only stand-in
+        p.neighbour_overflow_steps += new_steps
         p.neighbour_max = max(p.neighbour_max, most)
         if dropped > 0:
             where = f"{int(getattr(st, 'neighbour_overflow_particles', 0))} particles with more than {self.bounds.max_neighbours}"

@@ -313,6 +313,7 @@ class AudioDriver:
         if not f:
             raise AudioError("inputs.audio.file is required to play a track (or run `ferro-art live ... --audio-in -|DEVICE`)")
         self.file = str(f)
+        self.cfg = audio_cfg  # what it was made from (a reset to a scene with the same section keeps it)
         self.mapping = m = AudioMapping.from_cfg(audio_cfg)
         self.feature, self.magnet, self.target, self.lo, self.hi = m.feature, m.magnet, m.target, m.lo, m.hi
         self.fps = float(fps)
@@ -351,6 +352,12 @@ class AudioDriver:
         w = u - k
         f = (1.0 - w) * self.feature_at_frame(k) + w * self.feature_at_frame(k + 1)
         return self.lo + f * (self.hi - self.lo)
+
+    def restart(self) -> None:
+        """A reset: the track from 0. Its features are computed once over the whole track from its
+        start (the followers from silence), so frame 0 reads them as at the first start; the live
+        wall clock of :meth:`value_now` starts again at its next read."""
+        self._t0 = None
 
     def start_clock(self, t0: float | None = None) -> None:
         """Live: the track starts now (``time.monotonic()``) or at ``t0``."""

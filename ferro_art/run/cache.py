@@ -1,9 +1,10 @@
 """Frame cache: simulate once, render the frames later, in any order, on any number of machines.
 
-``simulate_to_cache`` runs exactly the frame loop of ``render`` (run/offline.render_to_video: the
-same Pipeline, the same audio overrides, the same steps) but, instead of ray marching, writes per
-frame what the ray marcher needs: particle positions, H at the particles, the magnets' states, the
-renderer's spike state after that frame's update (SpikeGrid.get_state) and the camera target. The
+``simulate_to_cache`` runs exactly the frames of ``render`` (run/frames.FrameDriver, as
+run/offline.render_to_video does: the same input, the track included, the same steps) but,
+instead of ray marching, writes per frame what the ray marcher needs: particle positions, H at
+the particles, the magnets' states, the renderer's spike state after that frame's update
+(SpikeGrid.get_state) and the camera target. The
 spike state has to be kept because the renderer integrates it frame after frame (growth and decay
 with dt); with it stored, frame k is rendered from its own file alone (``CachedFrameRenderer``):
 the surface built from the positions, the spike state restored, the same march. The frames are
@@ -160,11 +161,10 @@ def simulate_to_cache(scene, preset_path, cache, frames: int, fps: float, arch="
     ``frames``); another hash is a CacheError unless ``force`` (the cache is cleared first).
     ``on_frame(k)`` is called after frame k is complete (tests interrupt there). Returns the manifest.
     """
-    from ..controls import resolve_overrides
     from ..engine import backend
-    from ..render.renderer import Renderer
-    from .offline import _health_note, _monitor, _stop_if_strict
-    from .pipeline import Pipeline, renderer_look
+    from .frames import FrameDriver, scene_track
+    from .offline import _health_note, _monitor
+    from .pipeline import Pipeline
 
     cache = Path(cache)
     arch_used = backend.init(arch)
@@ -186,16 +186,11 @@ def simulate_to_cache(scene, preset_path, cache, frames: int, fps: float, arch="
     (cache / "frames").mkdir(parents=True, exist_ok=True)
     (cache / "snapshots").mkdir(parents=True, exist_ok=True)
 
-    pipe = Pipeline(scene, arch=arch, render=False, fps=fps)
     # the renderer's surface and spike state without its ray marcher: the spikes' history is
-    # integrated here exactly as render_to_video's renderer does it
-    renderer = Renderer(pipe.render_cfg, scene.container.size, pipe.sim.p.cap, march=False,
-                        particle_spacing=scene.particles.spacing, **renderer_look(scene, pipe.render_cfg))
-    audio = None
-    if scene.inputs is not None and scene.inputs.audio is not None:
-        from ..io.audio import AudioDriver
-
-        audio = AudioDriver(scene.inputs.audio, fps)
+    # integrated here exactly as render_to_video's renderer does it (the same frame driver)
+    pipe = Pipeline(scene, arch=arch, render="state", fps=fps)
+    renderer = pipe.renderer
+    audio = scene_track(scene, fps)
     manifest = old or dict(
         format=FORMAT, version=VERSION, ferro_art=__version__, preset=str(preset_path), preset_hash=digest,
         fps=float(fps), arch=arch_used, frames_complete=0, particles=int(pipe.sim.n), capacity=int(pipe.sim.p.cap),
@@ -217,34 +212,29 @@ def simulate_to_cache(scene, preset_path, cache, frames: int, fps: float, arch="
         return manifest
     bar = Progress(frames - start, label="simulate") if progress else None
     mon = _monitor(scene, health, bar)
-    if mon is not None:
-        pipe.step_hooks.append(lambda sim: _stop_if_strict(mon.observe_step(sim), strict))
+    driver = FrameDriver(pipe, fps, track=audio, health=mon, strict=strict)
     done = start
+
+    def write(k, _img, _info):
+        nonlocal done
+        arrays = _frame_arrays(k, pipe, renderer, fps)
+        _atomic_write(frame_path(cache, k), npz_bytes(arrays))
+        _atomic_write(snapshot_path(cache, k), npz_bytes(_snapshot_arrays(pipe.sim.snapshot())))
+        if manifest["camera_target"] is None:
+            manifest["camera_target"] = arrays["camera_target"]
+            manifest["spike_grid_shape"] = list(renderer.spike_grid.shape)
+        manifest["frames_complete"] = k + 1
+        _write_manifest(cache, manifest)  # now frame k counts
+        if k > 0:  # only the last snapshot is kept (a resume needs no other)
+            snapshot_path(cache, k - 1).unlink(missing_ok=True)
+        done = k + 1
+        if on_frame is not None:
+            on_frame(k)
+        if bar:
+            bar.update(done - start, f"t={pipe.sim.time:.2f}s n={pipe.sim.n}{_health_note(mon)}")
+
     try:
-        for k in range(start, frames):
-            overrides = {}
-            if audio is not None:
-                i, ov = audio.override_at_frame(k)
-                overrides = resolve_overrides(scene.magnets, pipe.sim.time, {i: ov})
-            pipe.frame(overrides, (k / fps - pipe.sim.time) if k > 0 else 0.0, 1.0 / fps)
-            if mon is not None:
-                _stop_if_strict(mon.check(pipe.sim), strict)
-            renderer.update_state(pipe.sim.p.x, pipe.sim.n, pipe.field, 1.0 / fps)
-            arrays = _frame_arrays(k, pipe, renderer, fps)
-            _atomic_write(frame_path(cache, k), npz_bytes(arrays))
-            _atomic_write(snapshot_path(cache, k), npz_bytes(_snapshot_arrays(pipe.sim.snapshot())))
-            if manifest["camera_target"] is None:
-                manifest["camera_target"] = arrays["camera_target"]
-                manifest["spike_grid_shape"] = list(renderer.spike_grid.shape)
-            manifest["frames_complete"] = k + 1
-            _write_manifest(cache, manifest)  # now frame k counts
-            if k > 0:  # only the last snapshot is kept (a resume needs no other)
-                snapshot_path(cache, k - 1).unlink(missing_ok=True)
-            done = k + 1
-            if on_frame is not None:
-                on_frame(k)
-            if bar:
-                bar.update(done - start, f"t={pipe.sim.time:.2f}s n={pipe.sim.n}{_health_note(mon)}")
+        driver.run(frames, write, start=start)
     finally:
         if bar:
             bar.close()

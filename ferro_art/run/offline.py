@@ -1,6 +1,7 @@
-"""Offline loops: simulate a preset to particle frames (no renderer is ever built here).
+"""Offline commands: render a preset to a video, simulate it to particle frames (no renderer).
 
-Both loops watch the run with a health monitor (engine/health.py): a broken bound is printed once,
+Both schedule the frames of the one frame driver (run/frames.FrameDriver) and write them; the
+driver watches the run with a health monitor (engine/health.py): a broken bound is printed once,
 on a line of its own above the progress bar, and kept in the monitor (the command prints its
 summary); ``strict=True`` stops the run there with a HealthError (exit 3), keeping every frame
 written before it (the MP4 is closed as on an interrupt, so it stays playable).
@@ -24,13 +25,6 @@ def _monitor(scene, health, bar):
     say = bar.message if bar is not None else (lambda text: print(text, file=sys.stderr, flush=True))
     mon.on_warning = lambda w: say(str(w))
     return mon
-
-
-def _stop_if_strict(new, strict):
-    if new and strict:
-        from ..engine.health import HealthError
-
-        raise HealthError(f"{new[0]} (--strict)")
 
 
 def _health_note(mon) -> str:
@@ -100,16 +94,12 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
     evenly over the clip (written with whatever frames there are if the render is interrupted).
     Returns the frames written.
     """
-    from ..controls import resolve_overrides
+    from .frames import FrameDriver, scene_track
     from .pipeline import Pipeline
 
     pipe = Pipeline(scene, arch=arch, render=True, width=width, height=height, fps=fps)
     cfg = pipe.render_cfg
-    audio = None
-    if scene.inputs is not None and scene.inputs.audio is not None:
-        from ..io.audio import AudioDriver
-
-        audio = AudioDriver(scene.inputs.audio, fps)
+    audio = scene_track(scene, fps)  # before any file is opened: a track that can not be had stops here
     outp = Path(out)
     png = outp.suffix == "" or outp.suffix.lower() == ".png"
     if png:
@@ -138,50 +128,47 @@ def render_to_video(scene, out: str, frames: int, fps: float, width=None, height
             usd = UsdWriter((folder / f"{folder.name}.usdc") if png else outp.with_suffix(".usdc"), fps,
                             len(scene.magnets))
     bar = Progress(frames, label="render") if progress else None
-    mon = _monitor(scene, health, bar)
-    if mon is not None:  # per step: speed and magnetization (cheap); per frame below: energy too
-        pipe.step_hooks.append(lambda sim: _stop_if_strict(mon.observe_step(sim), strict))
+    mon = _monitor(scene, health, bar)  # per step: speed and magnetization (cheap); per frame: energy too
+    driver = FrameDriver(pipe, fps, track=audio, health=mon, strict=strict)
     written = 0
     img = None
     still_k = frames - 1 if still_at is None else min(frames - 1, max(0, int(round(still_at * fps))))
     still_img = None
     sheet_ks = set(np.linspace(0, frames - 1, min(sheet_frames, frames)).round().astype(int).tolist()) if sheet else set()
     sheet_imgs = []
+
+    def write(k, frame_img, _info):
+        nonlocal img, written, still_img
+        img = frame_img
+        if png:
+            iio.imwrite(folder / f"frame_{k:05d}.png", img)
+        else:
+            sink.write(img)
+        if exp_dir is not None and "ply" in export:
+            write_ply(exp_dir / f"frame_{k:05d}.ply", pipe.sim.positions(), pipe.sim.velocities())
+        if exp_dir is not None and "obj" in export:
+            from ..io.export import surface_nets, write_obj
+
+            surf = pipe.renderer.surface
+            write_obj(exp_dir / f"surface_{k:05d}.obj", *surface_nets(surf.phi.to_numpy(), surf.dx))
+        if usd is not None:
+            from ..io.usd_export import fluid_mesh
+
+            usd.add_frame(k, *fluid_mesh(pipe.renderer), pipe.sim.magnet_states())
+        written += 1
+        if still is not None and k == still_k:
+            still_img = img if still_size is None else _render_still(pipe, still_size)
+        if k in sheet_ks:
+            sheet_imgs.append((img.copy(), pipe.sim.time))
+        if on_frame is not None:
+            on_frame(k, img, pipe)
+        if bar:
+            mag = pipe.sim.magnetics
+            warn = f" magnetization NOT converged in {mag.unconverged} solves ({mag.last_info.get('reason', '')})" if mag and mag.unconverged else ""
+            bar.update(written, f"t={pipe.sim.time:.2f}s{warn}{_health_note(mon)}")
+
     try:
-        for k in range(frames):
-            overrides = {}
-            if audio is not None:
-                i, ov = audio.override_at_frame(k)
-                overrides = resolve_overrides(scene.magnets, pipe.sim.time, {i: ov})
-            img, _ = pipe.frame(overrides, (k / fps - pipe.sim.time) if k > 0 else 0.0, 1.0 / fps)
-            if mon is not None:
-                _stop_if_strict(mon.check(pipe.sim), strict)
-            if png:
-                iio.imwrite(folder / f"frame_{k:05d}.png", img)
-            else:
-                sink.write(img)
-            if exp_dir is not None and "ply" in export:
-                write_ply(exp_dir / f"frame_{k:05d}.ply", pipe.sim.positions(), pipe.sim.velocities())
-            if exp_dir is not None and "obj" in export:
-                from ..io.export import surface_nets, write_obj
-
-                surf = pipe.renderer.surface
-                write_obj(exp_dir / f"surface_{k:05d}.obj", *surface_nets(surf.phi.to_numpy(), surf.dx))
-            if usd is not None:
-                from ..io.usd_export import fluid_mesh
-
-                usd.add_frame(k, *fluid_mesh(pipe.renderer), pipe.sim.magnet_states())
-            written += 1
-            if still is not None and k == still_k:
-                still_img = img if still_size is None else _render_still(pipe, still_size)
-            if k in sheet_ks:
-                sheet_imgs.append((img.copy(), pipe.sim.time))
-            if on_frame is not None:
-                on_frame(k, img, pipe)
-            if bar:
-                mag = pipe.sim.magnetics
-                warn = f" magnetization NOT converged in {mag.unconverged} solves ({mag.last_info.get('reason', '')})" if mag and mag.unconverged else ""
-                bar.update(written, f"t={pipe.sim.time:.2f}s{warn}{_health_note(mon)}")
+        driver.run(frames, write)
     finally:
         if sink is not None:
             sink.close()
@@ -222,37 +209,39 @@ def simulate_to_frames(scene, out: Path, seconds: float, fps: float, arch: str =
                        health=None, strict=False) -> int:
     """Simulate and write frame 0..N (N = seconds * fps) to ``out``; returns the frames written.
 
-    Each frame is written atomically (temp file + rename), so an interrupted run leaves every
-    frame so far complete. ``health``: the HealthMonitor to report to (None: a new one; False:
-    none), fed after every step and checked at every frame; ``strict``: a warning stops the run
-    (HealthError) at that step.
+    The frames of ``render`` (run/frames.FrameDriver: the same input, the track included, and the
+    same steps), without a renderer: frame k's positions are those ``render`` drew at k / fps, bit
+    for bit. Each frame is written atomically (temp file + rename), so an interrupted run leaves
+    every frame so far complete. ``health``: the HealthMonitor to report to (None: a new one;
+    False: none), fed after every step and checked at every frame; ``strict``: a warning stops
+    the run (HealthError) at that step.
     """
-    from ..engine.simulation import Simulation
+    from .frames import FrameDriver, scene_track
+    from .pipeline import Pipeline
 
     out.mkdir(parents=True, exist_ok=True)
-    sim = Simulation(scene, arch=arch)
+    pipe = Pipeline(scene, arch=arch, render=False, fps=fps)
+    track = scene_track(scene, fps)
+    sim = pipe.sim
     n_frames = int(round(seconds * fps))
     bar = Progress(n_frames + 1, label="simulate") if progress else None
     mon = _monitor(scene, health, bar)
+    driver = FrameDriver(pipe, fps, track=track, health=mon, strict=strict)
     written = 0
+
+    def write(k, _img, _info):
+        nonlocal written
+        path = out / f"frame_{k:05d}.{fmt}"
+        if fmt == "npz":
+            write_npz(path, sim)
+        else:
+            write_ply(path, sim.positions(), sim.velocities())
+        written += 1
+        if bar:
+            bar.update(written, f"t={sim.time:.2f}s n={sim.n} dt={sim.stats.dt:.1e}{_health_note(mon)}")
+
     try:
-        for k in range(n_frames + 1):
-            if k > 0:
-                end = sim.time + (k / fps - sim.time)  # sim.advance(k / fps - sim.time), watched after every step
-                while sim.time < end - 1e-12:
-                    sim.step(max_dt=end - sim.time)
-                    if mon is not None:
-                        _stop_if_strict(mon.observe_step(sim), strict)
-            if mon is not None:
-                _stop_if_strict(mon.check(sim), strict)
-            path = out / f"frame_{k:05d}.{fmt}"
-            if fmt == "npz":
-                write_npz(path, sim)
-            else:
-                write_ply(path, sim.positions(), sim.velocities())
-            written += 1
-            if bar:
-                bar.update(written, f"t={sim.time:.2f}s n={sim.n} dt={sim.stats.dt:.1e}{_health_note(mon)}")
+        driver.run(n_frames + 1, write)
     finally:
         if bar:
             bar.close()

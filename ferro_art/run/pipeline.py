@@ -5,7 +5,8 @@ the scene has magnets and [spikes] enabled, magnetics only when it has magnets (
 
 A Pipeline lives as long as the show: every Taichi field is allocated when it is built, and
 ``reset()`` (also with another scene of the same :meth:`Pipeline.shape`) starts over in place,
-so no kernel is compiled again. ``frame()`` is the one frame loop body of ``render`` and ``live``.
+so no kernel is compiled again. ``frame()`` is the one frame loop body of ``live`` and of the
+offline frame driver (run/frames.py: ``render``, ``simulate --out``, ``simulate --cache``).
 """
 import time
 from dataclasses import dataclass
@@ -44,6 +45,9 @@ class FrameInfo:
 
 
 class Pipeline:
+    """``render``: True (frames are images), False (no renderer) or "state" (the renderer's surface
+    and spike state without its ray marcher: :meth:`frame` gives no image)."""
+
     def __init__(self, scene, arch="auto", render=True, width=None, height=None, fps=None):
         self.sim = Simulation(scene, arch=arch)
         self.step_hooks = []  # called with the Simulation after every step (offline: the health monitor)
@@ -54,8 +58,11 @@ class Pipeline:
         if render:
             from ..render.renderer import Renderer
 
+            # render "state": the surface and the spike state of every frame, no ray marcher (a
+            # frame cache stores them: run/cache.py); frame() then gives no image
             self.renderer = Renderer(self.render_cfg, scene.container.size, self.sim.p.cap,
-                                     particle_spacing=scene.particles.spacing, **self._look(scene))
+                                     particle_spacing=scene.particles.spacing, march=(render != "state"),
+                                     **self._look(scene))
         self.resets = 0
 
     def _look(self, scene) -> dict:
@@ -113,7 +120,12 @@ class Pipeline:
         return None if m is None else m.solver.H
 
     def render(self, dt):
-        return self.renderer.render(self.sim.p.x, self.sim.n, self.field, t=self.sim.time, dt=dt)
+        """The frame's image; None for a renderer without a marcher (the spike state is updated)."""
+        r = self.renderer
+        if not r.with_marcher:
+            r.update_state(self.sim.p.x, self.sim.n, self.field, dt)
+            return None
+        return r.render(self.sim.p.x, self.sim.n, self.field, t=self.sim.time, dt=dt)
 
     def advance(self, seconds: float, budget_s: float | None = None) -> tuple[int, bool]:
         """``seconds`` of simulated time, or as much of it as fits in ``budget_s`` of wall time
@@ -141,7 +153,7 @@ class Pipeline:
         seconds this frame advanced (live.clock "simulation": the spikes keep the fluid's time,
         also when the budget ran out before ``seconds``).
 
-        Returns (image or None without a renderer, FrameInfo)."""
+        Returns (image, or None without a renderer or with a "state" one, FrameInfo)."""
         info = FrameInfo()
         t0 = time.perf_counter()
         t_sim0 = self.sim.time

@@ -19,6 +19,7 @@ import time
 import urllib.request
 from pathlib import Path
 
+import pytest
 from pythonosc.udp_client import SimpleUDPClient
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -187,5 +188,124 @@ def test_switching_between_audio_and_silent_presets_decodes_once(tmp_path):
         loop.run()
         assert loop.preset_path.name == "loud.toml" and loop.frame == loop.max_frames
         assert loop.watcher.path.name == "loud.toml"  # a refused switch leaves the reloads on the playing file
+    finally:
+        loop.close()
+
+
+MAGNET_A = """
+[[magnets]]
+type = "dipole"
+position = [0.02, 0.02, -0.012]
+strength = 0.3
+strength_min = 0.1
+strength_max = 0.5
+"""
+MAGNET_B = """
+[[magnets]]
+type = "dipole"
+position = [0.015, 0.02, -0.012]
+strength = 2.0
+strength_min = 1.0
+strength_max = 3.0
+
+[[magnets]]
+type = "dipole"
+position = [0.025, 0.02, -0.012]
+strength = 0.4
+strength_min = 0.2
+strength_max = 0.6
+"""
+
+
+def test_a_switch_brings_its_own_controls(tmp_path):
+    # issue 22.5, in-process with real sockets: a show of a one-magnet preset (strength 0.1..0.5)
+    # and a two-magnet one (1..3 and 0.2..0.6). The same normalised fader from a real OSC client
+    # gives each preset's own SI value; magnet 1 exists (OSC, OSCQuery's tree, the control page)
+    # only while the two-magnet preset plays; elsewhere its messages are counted and ignored.
+    import urllib.error
+
+    from ferro_art.run.live import LiveLoop
+
+    text = (ROOT / "tests" / "data" / "audio_live.toml").read_text()
+    text = text[: text.index("\n[[magnets]]\n")] + '\n[magnetization]\nmethod = "external"\n'
+    text += "\n[render]\nwidth = 96\nheight = 64\n"
+    (tmp_path / "one.toml").write_text(text + MAGNET_A)
+    (tmp_path / "two.toml").write_text(text + MAGNET_B)
+    loop = LiveLoop(tmp_path / "one.toml", arch="cpu", frames=1, osc="127.0.0.1:0", preview="127.0.0.1:0",
+                    oscquery="127.0.0.1:0", show=[tmp_path / "two.toml"])
+    try:
+        loop.run()
+        http, oq = loop.preview.url, loop.oscquery.url
+        client = SimpleUDPClient("127.0.0.1", loop.osc.port)
+
+        def get(url):
+            with urllib.request.urlopen(url, timeout=5) as r:
+                return r.read()
+
+        def received(n):
+            t0 = time.monotonic()
+            while loop.osc.counters()["received"] < n:
+                assert time.monotonic() - t0 < 10, loop.osc.counters()
+                time.sleep(0.01)
+
+        def frame():  # one frame of the loop: a pending switch applies at its start
+            loop.max_frames += 1
+            loop.run()
+
+        def controls_of(name, n):
+            """What each of OSC, OSCQuery and the control page offers while ``name`` plays."""
+            assert loop.preset_path.stem == name and len(loop._magnets()) == n
+            assert len(loop.osc.ranges) == n
+            tree = json.loads(get(oq))["CONTENTS"]["ferro"]["CONTENTS"]["magnet"]["CONTENTS"]
+            assert sorted(tree) == [str(i) for i in range(n)]
+            info = json.loads(get(oq + "?HOST_INFO"))
+            assert info["PRESET"] == name and info["NAMESPACE_VERSION"] == loop.controls_info["version"]
+            names = set(re.findall(r'name="(/ferro/magnet/[^"]*)"', get(http + "control").decode()))
+            assert names == {f"/ferro/magnet/{i}/{k}" for i in range(n) for k in ("strength", "position", "on")}
+            st = json.loads(get(http + "stats.json"))
+            assert st["controls"] == loop.controls_info and st["controls"]["magnets"] == n
+            return tree
+
+        tree = controls_of("one", 1)
+        assert tree["0"]["CONTENTS"]["strength_si"]["RANGE"] == [{"MIN": 0.1, "MAX": 0.5}]
+        client.send_message("/ferro/magnet/0/strength", 0.25)
+        client.send_message("/ferro/magnet/1/strength", 0.25)  # "one" has no magnet 1: counted, ignored
+        received(2)
+        frame()
+        assert loop._magnets()[0]["strength"] == pytest.approx(0.2)  # 0.1 + 0.25 (0.5 - 0.1)
+        c = loop.osc.counters()
+        assert c["absent_magnet"] == 1 and c["rejected_by_reason"] == {"bad_index": 1}
+        assert set(loop.controls.snapshot()) == {0}
+        with pytest.raises(urllib.error.HTTPError):
+            get(oq + "ferro/magnet/1/strength")
+
+        client.send_message("/ferro/preset", "two")
+        received(3)
+        frame()
+        assert loop.event_counts["switch"] == 1
+        tree = controls_of("two", 2)
+        assert tree["0"]["CONTENTS"]["strength_si"]["RANGE"] == [{"MIN": 1.0, "MAX": 3.0}]
+        assert tree["1"]["CONTENTS"]["strength_si"]["RANGE"] == [{"MIN": 0.2, "MAX": 0.6}]
+        # the old preset's value (0.2) did not follow: "two" plays its own keyframes until a fader moves
+        assert [m["strength"] for m in loop._magnets()] == pytest.approx([2.0, 0.4])
+        client.send_message("/ferro/magnet/0/strength", 0.25)
+        client.send_message("/ferro/magnet/1/strength", 0.25)
+        received(5)
+        frame()
+        assert [m["strength"] for m in loop._magnets()] == pytest.approx([1.5, 0.3])  # 1 + 0.25 * 2; 0.2 + 0.25 * 0.4
+        assert json.loads(get(oq + "ferro/magnet/1/strength_si?VALUE"))["VALUE"] == pytest.approx([0.3])
+        assert loop.osc.counters()["absent_magnet"] == 1
+
+        client.send_message("/ferro/preset", "one")
+        received(6)
+        frame()
+        controls_of("one", 1)
+        client.send_message("/ferro/magnet/0/strength", 0.25)
+        client.send_message("/ferro/magnet/1/strength", 0.25)
+        received(8)
+        frame()
+        assert loop._magnets()[0]["strength"] == pytest.approx(0.2)
+        assert loop.osc.counters()["absent_magnet"] == 2 and set(loop.controls.snapshot()) == {0}
+        assert loop.show.builds == 2 and loop.event_counts["switch"] == 2  # one per magnet count, at start
     finally:
         loop.close()

@@ -6,6 +6,11 @@ and pause. Every control is an ``<input>`` whose ``name`` is the OSC address it 
 posts ``{"address": ..., "args": [...]}`` to ``/osc`` and the live loop hands that to the OSC
 server's own parser as an OSC datagram (:func:`datagram`), so the page goes through the same
 :class:`~ferro_art.controls.Controls`, ranges, validation and counters as OSC from a controller.
+
+The page follows the playing preset (issue 22.5): the live loop renders it again at each preset
+switch or reload (the new preset's magnets, their count included), and an open page polls
+``/stats.json`` once a second and reloads itself when ``controls.version`` differs from the one
+it was rendered with, so after a switch a browser shows the new preset's faders.
 """
 from __future__ import annotations
 
@@ -39,9 +44,11 @@ def _param(kind):
     raise KeyError(kind)
 
 
-def page(ranges, presets=(), magnets=()) -> bytes:
+def page(ranges, presets=(), magnets=(), version=0, preset="") -> bytes:
     """The page for len(ranges) magnets, preset buttons for ``presets`` (names), initial values
-    from ``magnets`` (the loop's snapshot: dicts with strength, position, on)."""
+    from ``magnets`` (the loop's snapshot: dicts with strength, position, on); ``version``: the
+    live loop's controls version it was rendered for (it reloads when /stats.json has another),
+    ``preset``: the playing preset's name (the heading)."""
     esc = html.escape
     rows = []
     strength, position, on = _param("strength"), _param("position"), _param("on")
@@ -70,13 +77,18 @@ def page(ranges, presets=(), magnets=()) -> bytes:
 <style>body{{font:15px sans-serif;background:#111;color:#ddd;margin:1em}}fieldset{{border:1px solid #444;margin:.6em 0}}
 label{{display:block;margin:.3em 0}}input[type=range]{{width:70%;vertical-align:middle}}
 input[type=button]{{margin:.2em;padding:.5em 1em}}#status{{color:#8a8}}</style></head><body>
-<h1>ferro-art</h1>{"".join(rows)}
+<h1>ferro-art<span id="preset">{": " + esc(preset) if preset else ""}</span></h1>{"".join(rows)}
 <fieldset><legend>show</legend>{buttons}
 <input type="button" name="{esc(_param("reset").address)}" value="reset">
 <label>pause <input type="checkbox" name="{esc(_param("pause").address)}"></label></fieldset>
 <p id="status">ready</p>
 <script>
 const status = document.getElementById("status");
+const VERSION = {int(version)};
+// a preset switch brings its own controls: reload when the loop's controls version moves on
+setInterval(() => fetch("/stats.json").then(r => r.json()).then(st => {{
+  if (st.controls && st.controls.version !== VERSION) location.reload();
+}}).catch(() => {{}}), 1000);
 function send(address, args) {{
   fetch("/osc", {{method: "POST", headers: {{"Content-Type": "application/json"}},
                  body: JSON.stringify({{address: address, args: args}})}})

@@ -433,7 +433,7 @@ class OscServer:
                  status_host: str = "", status_port: int = 9001, receiver: str | None = None,
                  rcvbuf: int | None = None):
         self.controls = controls
-        self.ranges = list(ranges)
+        self.ranges = list(ranges)  # the playing preset's, one per magnet: swapped whole (set_ranges)
         self._host, self._port = host, int(port)
         self._status = (status_host, int(status_port)) if status_host else None
         self._want_receiver = receiver  # None: the module's RECEIVER at start()
@@ -447,9 +447,17 @@ class OscServer:
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._c = {"received": 0, "accepted": 0, "rejected": 0, "unknown_address": 0, "messages_applied": 0,
-                   "bytes": 0, "status_sent": 0, "status_errors": 0, "receiver_drops": 0}
+                   "bytes": 0, "status_sent": 0, "status_errors": 0, "receiver_drops": 0, "absent_magnet": 0}
         self._by_reason = {r: 0 for r in REASONS}
         self.last_reject: str = ""
+
+    def set_ranges(self, ranges: Sequence[MagnetRanges]) -> None:
+        """The playing preset's magnets (issue 22.5): a preset switch or reload swaps the whole
+        list at the frame boundary where the new preset starts. The receive thread reads the list
+        once per message, so every message maps with one preset's ranges, the old or the new;
+        a magnet index the new list lacks is rejected (``bad_index``) and counted in
+        ``absent_magnet``, never an error."""
+        self.ranges = list(ranges)
 
     # -- lifecycle ----------------------------------------------------------------------
     def start(self) -> "OscServer":
@@ -699,9 +707,12 @@ class OscServer:
         if not idx.isdigit() or not idx.isascii():
             raise OscReject("bad_index", f"magnet index {idx!r}")
         i = int(idx)
-        if i >= len(self.ranges):
-            raise OscReject("bad_index", f"no magnet {i} ({len(self.ranges)} magnets)")
-        r = self.ranges[i]
+        ranges = self.ranges  # once: a preset switch may swap the list meanwhile (set_ranges)
+        if i >= len(ranges):
+            with self._lock:
+                self._c["absent_magnet"] += 1
+            raise OscReject("bad_index", f"no magnet {i} (the playing preset has {len(ranges)})")
+        r = ranges[i]
         if kind == "on":
             on = _switch(args)
             if on is None:

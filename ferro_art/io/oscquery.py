@@ -1,11 +1,21 @@
 """OSCQuery: the live show's OSC namespace over HTTP, for controllers to discover (issue 12.1).
 
 The Vidvox/ossia OSCQuery proposal: ``GET /`` answers the JSON tree of every address the OSC
-server accepts (``io/parameters.py``, one node per magnet of the show) with its ``TYPE``,
+server accepts (``io/parameters.py``, one node per magnet of the playing preset) with its ``TYPE``,
 ``RANGE``, ``UNIT``, ``DESCRIPTION``, ``ACCESS`` and current ``VALUE``; ``GET /<address>`` one
 node, ``GET /<address>?VALUE`` (or any single attribute) just that; ``GET /?HOST_INFO`` names the
 OSC port and transport. Values come from the live loop's snapshot of the magnets, refreshed every
 frame (:meth:`OscQueryServer.set_values`), so a value set over OSC shows at the next frame.
+
+The tree follows the playing preset (issue 22.5): a preset switch or reload swaps its magnets
+and their ranges (:meth:`OscQueryServer.set_ranges`, at the frame where the new preset starts),
+so ``/ferro/magnet/1/...`` is there only while a preset with two magnets plays. The proposal's
+way to say so is a ``PATH_ADDED`` / ``PATH_REMOVED`` / ``PATH_CHANGED`` push over its websocket
+to ``LISTEN`` clients; this server has no websocket (``HOST_INFO`` lists neither ``LISTEN`` nor
+``PATH_CHANGED`` and no ``WS_PORT``), so clients re-query over HTTP: every answer is built from
+the tree of the moment (``Cache-Control: no-cache``), and ``GET /?HOST_INFO`` carries
+``NAMESPACE_VERSION`` (non-standard: a counter bumped at each swap) and ``PRESET`` (the playing
+preset's name), so a client can poll that small answer and re-read the tree when it changes.
 
 Where the ``zeroconf`` package is installed (the ``oscquery`` extra) the server is advertised
 as ``_oscjson._tcp`` and the OSC port as ``_osc._udp``, on the interface the server binds
@@ -77,7 +87,7 @@ class OscQueryServer:
     def __init__(self, osc_port: int, ranges, host: str = "127.0.0.1", port: int = 0, name: str = "ferro-art",
                  advertise: bool = True):
         self.osc_port = int(osc_port)
-        self.ranges = list(ranges)
+        self._tree = (list(ranges), 0, "")  # (ranges, version, preset): swapped whole (set_ranges)
         self.name = name
         self._values = ([], False)  # (magnet dicts, paused): swapped whole, read without a lock
         self._httpd = ThreadingHTTPServer((host, int(port)), self._handler())
@@ -92,17 +102,35 @@ class OscQueryServer:
         """The current magnets (dicts with strength, position, on, direction) and the pause flag."""
         self._values = (list(magnets), bool(paused))
 
-    def host_info(self) -> dict:
-        return {"NAME": self.name, "OSC_PORT": self.osc_port, "OSC_TRANSPORT": "UDP", "EXTENSIONS": EXTENSIONS}
+    def set_ranges(self, ranges, preset: str = "") -> int:
+        """The playing preset's magnets (their MagnetRanges) and name: the tree's per-magnet
+        nodes and RANGEs from now on. Bumps and returns :attr:`version`."""
+        self._tree = (list(ranges), self._tree[1] + 1, str(preset))
+        return self._tree[1]
 
-    def namespace(self) -> dict:
+    @property
+    def ranges(self) -> list:
+        return self._tree[0]
+
+    @property
+    def version(self) -> int:
+        """Bumped at each :meth:`set_ranges` (HOST_INFO's NAMESPACE_VERSION)."""
+        return self._tree[1]
+
+    def host_info(self, tree=None) -> dict:
+        _, version, preset = tree or self._tree
+        return {"NAME": self.name, "OSC_PORT": self.osc_port, "OSC_TRANSPORT": "UDP", "EXTENSIONS": EXTENSIONS,
+                "NAMESPACE_VERSION": version, "PRESET": preset}
+
+    def namespace(self, tree=None) -> dict:
+        ranges = (tree or self._tree)[0]
         mags, paused = self._values
         root = {"FULL_PATH": "/", "CONTENTS": {}}
         for p in parameters.PARAMETERS:
-            idxs = range(len(self.ranges)) if p.per_magnet else [None]
+            idxs = range(len(ranges)) if p.per_magnet else [None]
             for i in idxs:
                 address = p.address.replace(parameters.MAGNET, str(i)) if i is not None else p.address
-                r = self.ranges[i] if i is not None else None
+                r = ranges[i] if i is not None else None
                 m = mags[i] if i is not None and i < len(mags) else None
                 node = {"FULL_PATH": address, "TYPE": p.types or "N",
                         "ACCESS": 2 if p.kind in ("reset", "preset") else 3,
@@ -119,8 +147,8 @@ class OscQueryServer:
                 cur["CONTENTS"][parts[-1]] = node
         return root
 
-    def node(self, path: str):
-        cur = self.namespace()
+    def node(self, path: str, tree=None):
+        cur = self.namespace(tree)
         for part in [q for q in path.strip("/").split("/") if q]:
             cur = cur.get("CONTENTS", {}).get(part)
             if cur is None:
@@ -134,11 +162,12 @@ class OscQueryServer:
         class Handler(BaseHTTPRequestHandler):
             def do_GET(self):
                 server.requests += 1
+                tree = server._tree  # one version of the tree for the whole answer
                 u = urlsplit(self.path)
                 attr = unquote(u.query).split("=")[0].upper() if u.query else ""
                 if attr == "HOST_INFO":
-                    return self._json(server.host_info())
-                node = server.node(unquote(u.path))
+                    return self._json(server.host_info(tree))
+                node = server.node(unquote(u.path), tree)
                 if node is None:
                     return self._send(404, b"no such OSC address\n", "text/plain")
                 if attr:
@@ -156,6 +185,7 @@ class OscQueryServer:
                 self.send_response(code)
                 self.send_header("Content-Type", ctype)
                 self.send_header("Content-Length", str(len(body)))
+                self.send_header("Cache-Control", "no-cache")  # revalidate: the tree follows the preset
                 self.end_headers()
                 if body:
                     self.wfile.write(body)

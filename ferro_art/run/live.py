@@ -187,6 +187,9 @@ class LiveLoop:
         self.osc = None
         self._osc_arg = osc
         self.oscquery = None
+        self._control_page = None  # (dispatch OscServer, handler, preset names) once /control is served
+        # the playing preset's controls (issue 22.5): swapped with it at a switch or reload
+        self.controls_info = {"version": 0, "preset": self.preset_path.stem, "magnets": len(self.scene.magnets)}
         self.audio_in = None
         self.audio = None
         self._audio_cache: dict = {}
@@ -320,10 +323,49 @@ class LiveLoop:
         self._restart_clock()  # the track (and the wall clock's spikes) from 0 with the new preset
         if self.audio_in is not None:
             self.audio_in.set_mapping_from_scene(scene)
+        self._swap_controls(name, scene, reason)
         ms = (time.perf_counter() - t0) * 1e3
         if reason is not None:
             self._event(reason, name, ms)
             log.info("%s: %s in %.1f ms", reason, name, ms)
+
+    def _swap_controls(self, name, scene, reason):
+        """A switch brings its own controls (issue 22.5), at the frame boundary where ``scene``
+        starts: the OSC server's magnet ranges (a normalised fader maps into the playing preset's
+        range; a magnet it lacks is counted and ignored), OSCQuery's tree and the control page
+        (re-rendered; an open one reloads when ``controls.version`` in /stats.json moves on).
+        A switch also drops the magnet overrides (values mapped for the old preset): the new one
+        plays its own keyframes until a control moves. A reload keeps them, less those of magnets
+        the new version lacks; the first play (reason None) keeps what arrived while compiling."""
+        n = len(scene.magnets)
+        if reason == "switch":
+            self.controls.clear_magnet()
+        elif reason == "reload":
+            for i in [i for i in self.controls.snapshot() if i >= n]:
+                self.controls.clear_magnet(i)
+        info = {"version": self.controls_info["version"] + 1, "preset": name, "magnets": n}
+        self.controls_info = info
+        self.stats["controls"] = dict(info)
+        dispatch = self._control_page[0] if self._control_page is not None else None
+        if self.osc is None and dispatch is None:
+            return  # no control input: nothing maps (and io.osc is not imported)
+        from ..io.osc import ranges_from_scene
+
+        ranges = ranges_from_scene(scene)
+        for srv in {id(x): x for x in (self.osc, dispatch) if x is not None}.values():
+            srv.set_ranges(ranges)
+        if self.oscquery is not None:
+            self.oscquery.set_ranges(ranges, name)
+            self.oscquery.set_values(self._magnets(), self.controls.paused)
+        if self._control_page is not None:
+            from ..io import control_page
+
+            _, handle, names = self._control_page
+            self.preview.set_control(control_page.page(ranges, self.show.names() or names, self._magnets(),
+                                                       version=info["version"], preset=name), handle)
+            if reason is not None:  # /stats.json says so now: an open control page reloads
+                self.stats.update(preset=str(self.preset_path), magnets=self._magnets())
+                self._publish(quiet=True)
 
     def _audio_driver(self, scene):
         """The decoded track of ``scene``'s [inputs.audio] (None without one, or with --audio-in);
@@ -367,7 +409,10 @@ class LiveLoop:
             return False, dispatch.last_reject or "rejected"
 
         names = [Path(p).stem for p in show_presets(self.preset_path, show)]
-        self.preview.set_control(control_page.page(dispatch.ranges, names, self._magnets()), handle)
+        self._control_page = (dispatch, handle, names)  # rendered again at each switch (_swap_controls)
+        self.preview.set_control(control_page.page(dispatch.ranges, names, self._magnets(),
+                                                   version=self.controls_info["version"],
+                                                   preset=self.preset_path.stem), handle)
 
     def _open_stream(self, target):
         from ..io.sinks import FfmpegSink, LiveSink, RawStdoutSink
@@ -578,6 +623,7 @@ class LiveLoop:
             "events": {"resets": 0, "switches": 0, "reloads": 0, "builds": 0, "last": None},
             "audio_in": None,
             "sinks": [],
+            "controls": dict(self.controls_info),  # the playing preset's controls: version, preset, magnets
         }
 
     def _event(self, kind, name, ms):

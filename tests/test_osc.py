@@ -593,3 +593,51 @@ def test_magnet_ranges_declared_in_the_preset(tmp_path):
         load_preset(scene(strength_min=1.0, strength_max=1.0))
     with pytest.raises(PresetError, match=r"magnets\[0\]\.response"):
         load_preset(scene(response=0.0))
+
+
+def test_set_ranges_swaps_what_a_fader_maps_to_and_what_oscquery_lists(server):
+    # issue 22.5: a preset switch swaps the magnets' ranges, their count included; a message for a
+    # magnet the playing preset lacks is counted (absent_magnet) and ignored, the server goes on
+    import json
+    import urllib.request
+
+    from ferro_art.io import control_page
+    from ferro_art.io.oscquery import OscQueryServer
+
+    srv, controls = server
+    c = SimpleUDPClient(*srv.address)
+    oq = OscQueryServer(srv.port, RANGES, port=0, advertise=False).start()
+    try:
+        def tree():
+            with urllib.request.urlopen(oq.url, timeout=5) as r:
+                return json.loads(r.read())["CONTENTS"]["ferro"]["CONTENTS"]["magnet"]["CONTENTS"]
+
+        def host_info():
+            with urllib.request.urlopen(oq.url + "?HOST_INFO", timeout=5) as r:
+                return json.loads(r.read())
+
+        assert sorted(tree()) == ["0", "1"] and host_info()["NAMESPACE_VERSION"] == 0
+        c.send_message("/ferro/magnet/0/strength", 0.5)
+        assert wait_for(lambda: controls.snapshot().get(0, {}).get("strength") == 5.0)  # 0.5 of [0, 10]
+        one = [MagnetRanges(100.0, 200.0, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0))]
+        srv.set_ranges(one)
+        assert oq.set_ranges(one, "one") == 1
+        assert sorted(tree()) == ["0"] and host_info()["PRESET"] == "one" and host_info()["NAMESPACE_VERSION"] == 1
+        assert tree()["0"]["CONTENTS"]["strength_si"]["RANGE"] == [{"MIN": 100.0, "MAX": 200.0}]
+        c.send_message("/ferro/magnet/0/strength", 0.5)
+        c.send_message("/ferro/magnet/1/strength", 0.5)
+        c.send_message("/ferro/magnet/0/strength_si", 999.0)
+        assert wait_for(lambda: srv.counters()["received"] == 4)
+        cnt = srv.counters()
+        assert cnt["absent_magnet"] == 1 and cnt["rejected_by_reason"] == {"bad_index": 1}
+        assert controls.snapshot() == {0: {"strength": 200.0}}  # 0.5 -> 150, then 999 clamped to the new range
+        assert srv.last_reject.startswith("/ferro/magnet/1/strength") and "has 1" in srv.last_reject
+        srv.set_ranges(RANGES)
+        oq.set_ranges(RANGES, "two")
+        assert sorted(tree()) == ["0", "1"] and host_info()["NAMESPACE_VERSION"] == 2
+        c.send_message("/ferro/magnet/1/strength", 0.5)
+        assert wait_for(lambda: controls.snapshot().get(1, {}).get("strength") == 0.0)  # 0.5 of [-4, 4]
+    finally:
+        oq.stop()
+    html = control_page.page(one, ["one", "two"], version=7, preset="one").decode()
+    assert "const VERSION = 7;" in html and "/ferro/magnet/0/strength" in html and "/ferro/magnet/1/" not in html

@@ -282,10 +282,7 @@ def test_a_switch_brings_its_own_controls(tmp_path):
         client.send_message("/ferro/preset", "two")
         received(3)
         frame()
-        assert loop.event_counts["switch"] == 1
-        tree = controls_of("two", 2)
-        assert tree["0"]["CONTENTS"]["strength_si"]["RANGE"] == [{"MIN": 1.0, "MAX": 3.0}]
-        assert tree["1"]["CONTENTS"]["strength_si"]["RANGE"] == [{"MIN": 0.2, "MAX": 0.6}]
+        assert loop.event_counts["switch"] == 1 and loop.preset_path.stem == "two"
         # the old preset's value (0.2) did not follow: "two" plays its own keyframes until a fader moves
         assert [m["strength"] for m in loop._magnets()] == pytest.approx([2.0, 0.4])
         client.send_message("/ferro/magnet/0/strength", 0.25)
@@ -293,19 +290,22 @@ def test_a_switch_brings_its_own_controls(tmp_path):
         received(5)
         frame()
         assert [m["strength"] for m in loop._magnets()] == pytest.approx([1.5, 0.3])  # 1 + 0.25 * 2; 0.2 + 0.25 * 0.4
-        assert json.loads(get(oq + "ferro/magnet/1/strength_si?VALUE"))["VALUE"] == pytest.approx([0.3])
         assert loop.osc.counters()["absent_magnet"] == 1
+        tree = controls_of("two", 2)
+        assert tree["0"]["CONTENTS"]["strength_si"]["RANGE"] == [{"MIN": 1.0, "MAX": 3.0}]
+        assert tree["1"]["CONTENTS"]["strength_si"]["RANGE"] == [{"MIN": 0.2, "MAX": 0.6}]
+        assert tree["1"]["CONTENTS"]["strength_si"]["VALUE"] == pytest.approx([0.3])
 
         client.send_message("/ferro/preset", "one")
         received(6)
         frame()
-        controls_of("one", 1)
         client.send_message("/ferro/magnet/0/strength", 0.25)
         client.send_message("/ferro/magnet/1/strength", 0.25)
         received(8)
         frame()
-        assert loop._magnets()[0]["strength"] == pytest.approx(0.2)
+        assert [m["strength"] for m in loop._magnets()] == pytest.approx([0.2])
         assert loop.osc.counters()["absent_magnet"] == 2 and set(loop.controls.snapshot()) == {0}
+        controls_of("one", 1)
         assert loop.show.builds == 2 and loop.event_counts["switch"] == 2  # one per magnet count, at start
     finally:
         loop.close()

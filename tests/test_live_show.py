@@ -222,6 +222,9 @@ def test_a_switch_brings_its_own_controls(tmp_path):
     # and a two-magnet one (1..3 and 0.2..0.6). The same normalised fader from a real OSC client
     # gives each preset's own SI value; magnet 1 exists (OSC, OSCQuery's tree, the control page)
     # only while the two-magnet preset plays; elsewhere its messages are counted and ignored.
+    # Where Chromium is installed, a control page opened before the switch reloads itself with the
+    # new preset's faders, and its magnet 1 slider maps into that magnet's range.
+    import shutil
     import urllib.error
 
     from ferro_art.run.live import LiveLoop
@@ -231,6 +234,8 @@ def test_a_switch_brings_its_own_controls(tmp_path):
     text += "\n[render]\nwidth = 96\nheight = 64\n"
     (tmp_path / "one.toml").write_text(text + MAGNET_A)
     (tmp_path / "two.toml").write_text(text + MAGNET_B)
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    pw = browser = None
     loop = LiveLoop(tmp_path / "one.toml", arch="cpu", frames=1, osc="127.0.0.1:0", preview="127.0.0.1:0",
                     oscquery="127.0.0.1:0", show=[tmp_path / "two.toml"])
     try:
@@ -242,7 +247,10 @@ def test_a_switch_brings_its_own_controls(tmp_path):
             with urllib.request.urlopen(url, timeout=5) as r:
                 return r.read()
 
-        def received(n):
+        def send(*messages):  # over UDP, and wait until the server has them all (page posts count too)
+            n = loop.osc.counters()["received"] + len(messages)
+            for address, value in messages:
+                client.send_message(address, value)
             t0 = time.monotonic()
             while loop.osc.counters()["received"] < n:
                 assert time.monotonic() - t0 < 10, loop.osc.counters()
@@ -268,9 +276,8 @@ def test_a_switch_brings_its_own_controls(tmp_path):
 
         tree = controls_of("one", 1)
         assert tree["0"]["CONTENTS"]["strength_si"]["RANGE"] == [{"MIN": 0.1, "MAX": 0.5}]
-        client.send_message("/ferro/magnet/0/strength", 0.25)
-        client.send_message("/ferro/magnet/1/strength", 0.25)  # "one" has no magnet 1: counted, ignored
-        received(2)
+        # the same normalised fader for both magnets; "one" has no magnet 1: counted, ignored
+        send(("/ferro/magnet/0/strength", 0.25), ("/ferro/magnet/1/strength", 0.25))
         frame()
         assert loop._magnets()[0]["strength"] == pytest.approx(0.2)  # 0.1 + 0.25 (0.5 - 0.1)
         c = loop.osc.counters()
@@ -278,16 +285,22 @@ def test_a_switch_brings_its_own_controls(tmp_path):
         assert set(loop.controls.snapshot()) == {0}
         with pytest.raises(urllib.error.HTTPError):
             get(oq + "ferro/magnet/1/strength")
+        if chromium is not None:
+            from playwright.sync_api import sync_playwright
 
-        client.send_message("/ferro/preset", "two")
-        received(3)
+            pw = sync_playwright().start()
+            browser = pw.chromium.launch(executable_path=chromium, args=["--no-sandbox"])
+            page = browser.new_page()
+            page.goto(http + "control")
+            page.wait_for_selector('#preset:has-text("one")')
+            assert page.locator('input[name^="/ferro/magnet/1/"]').count() == 0
+
+        send(("/ferro/preset", "two"))
         frame()
         assert loop.event_counts["switch"] == 1 and loop.preset_path.stem == "two"
         # the old preset's value (0.2) did not follow: "two" plays its own keyframes until a fader moves
         assert [m["strength"] for m in loop._magnets()] == pytest.approx([2.0, 0.4])
-        client.send_message("/ferro/magnet/0/strength", 0.25)
-        client.send_message("/ferro/magnet/1/strength", 0.25)
-        received(5)
+        send(("/ferro/magnet/0/strength", 0.25), ("/ferro/magnet/1/strength", 0.25))
         frame()
         assert [m["strength"] for m in loop._magnets()] == pytest.approx([1.5, 0.3])  # 1 + 0.25 * 2; 0.2 + 0.25 * 0.4
         assert loop.osc.counters()["absent_magnet"] == 1
@@ -295,17 +308,29 @@ def test_a_switch_brings_its_own_controls(tmp_path):
         assert tree["0"]["CONTENTS"]["strength_si"]["RANGE"] == [{"MIN": 1.0, "MAX": 3.0}]
         assert tree["1"]["CONTENTS"]["strength_si"]["RANGE"] == [{"MIN": 0.2, "MAX": 0.6}]
         assert tree["1"]["CONTENTS"]["strength_si"]["VALUE"] == pytest.approx([0.3])
+        if browser is not None:  # the page opened while "one" played has reloaded itself
+            page.wait_for_selector('#preset:has-text("two")', timeout=20000)
+            page.fill('input[name="/ferro/magnet/1/strength"]', "0.75")
+            t0 = time.monotonic()
+            while loop.controls.snapshot()[1]["strength"] != pytest.approx(0.5):  # 0.2 + 0.75 * 0.4
+                assert time.monotonic() - t0 < 10, ("the page's magnet 1 slider", loop.controls.snapshot())
+                time.sleep(0.02)
 
-        client.send_message("/ferro/preset", "one")
-        received(6)
+        send(("/ferro/preset", "one"))
         frame()
-        client.send_message("/ferro/magnet/0/strength", 0.25)
-        client.send_message("/ferro/magnet/1/strength", 0.25)
-        received(8)
+        send(("/ferro/magnet/0/strength", 0.25), ("/ferro/magnet/1/strength", 0.25))
         frame()
         assert [m["strength"] for m in loop._magnets()] == pytest.approx([0.2])
         assert loop.osc.counters()["absent_magnet"] == 2 and set(loop.controls.snapshot()) == {0}
         controls_of("one", 1)
+        if browser is not None:
+            page.wait_for_selector('#preset:has-text("one")', timeout=20000)
+            assert page.locator('input[name^="/ferro/magnet/1/"]').count() == 0
+            assert page.locator('input[name="/ferro/magnet/0/strength"]').count() == 1
         assert loop.show.builds == 2 and loop.event_counts["switch"] == 2  # one per magnet count, at start
     finally:
+        if browser is not None:
+            browser.close()
+        if pw is not None:
+            pw.stop()
         loop.close()

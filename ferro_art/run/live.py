@@ -338,34 +338,38 @@ class LiveLoop:
         plays its own keyframes until a control moves. A reload keeps them, less those of magnets
         the new version lacks; the first play (reason None) keeps what arrived while compiling."""
         n = len(scene.magnets)
-        if reason == "switch":
-            self.controls.clear_magnet()
-        elif reason == "reload":
-            for i in [i for i in self.controls.snapshot() if i >= n]:
-                self.controls.clear_magnet(i)
         info = {"version": self.controls_info["version"] + 1, "preset": name, "magnets": n}
         self.controls_info = info
         self.stats["controls"] = dict(info)
         dispatch = self._control_page[0] if self._control_page is not None else None
-        if self.osc is None and dispatch is None:
-            return  # no control input: nothing maps (and io.osc is not imported)
-        from ..io.osc import ranges_from_scene
+        ranges = None
+        if self.osc is not None or dispatch is not None:  # else nothing maps (and io.osc is not imported)
+            from ..io.osc import ranges_from_scene
 
-        ranges = ranges_from_scene(scene)
-        for srv in {id(x): x for x in (self.osc, dispatch) if x is not None}.values():
-            srv.set_ranges(ranges)
+            ranges = ranges_from_scene(scene)
+            for srv in {id(x): x for x in (self.osc, dispatch) if x is not None}.values():
+                srv.set_ranges(ranges)  # first: what arrives from now on maps for the new preset
+        if reason == "switch":  # then the old preset's values go
+            self.controls.clear_magnet()
+        elif reason == "reload":
+            for i in [i for i in self.controls.snapshot() if i >= n]:
+                self.controls.clear_magnet(i)
+        if ranges is None:
+            return
+        # the new preset's magnets at t = 0 with the controls kept (the simulation gets them next frame)
+        mags = self._magnets(magnet_states(scene.magnets, 0.0,
+                                           resolve_overrides(scene.magnets, 0.0, self.controls.snapshot())))
         if self.oscquery is not None:
             self.oscquery.set_ranges(ranges, name)
-            self.oscquery.set_values(self._magnets(), self.controls.paused)
+            self.oscquery.set_values(mags, self.controls.paused)
         if self._control_page is not None:
             from ..io import control_page
 
             _, handle, names = self._control_page
-            self.preview.set_control(control_page.page(ranges, self.show.names() or names, self._magnets(),
+            self.preview.set_control(control_page.page(ranges, self.show.names() or names, mags,
                                                        version=info["version"], preset=name), handle)
-            if reason is not None:  # /stats.json says so now: an open control page reloads
-                self.stats.update(preset=str(self.preset_path), magnets=self._magnets())
-                self._publish(quiet=True)
+            if reason is not None:  # /stats.json's controls say so now: an open control page reloads
+                self._publish(quiet=True)  # (the rest of the stats as of the last window, as before)
 
     def _audio_driver(self, scene):
         """The decoded track of ``scene``'s [inputs.audio] (None without one, or with --audio-in);
@@ -579,8 +583,9 @@ class LiveLoop:
                 stage_ms = {}
         return 0
 
-    def _magnets(self):
-        states = self.pipe.sim.magnet_states() if self.pipe is not None else magnet_states(self.scene.magnets, 0.0)
+    def _magnets(self, states=None):
+        if states is None:
+            states = self.pipe.sim.magnet_states() if self.pipe is not None else magnet_states(self.scene.magnets, 0.0)
         return [
             {"position": [float(c) for c in m.position], "strength": float(m.strength), "on": bool(m.on),
              "type": m.type, "direction": [float(c) for c in m.direction]}

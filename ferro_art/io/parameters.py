@@ -70,7 +70,7 @@ PARAMETERS: tuple[Parameter, ...] = (
     Parameter("/ferro/magnet/{i}/position_si", "fff", "position_si", "the position box", "m",
               "the preset's position", "position in metres, clamped to the box"),
     Parameter("/ferro/preset", "s", "preset", "a preset of the show", "", "the first preset",
-              "switch to the named preset (applied by the loop at the next frame)"),
+              "switch to the named preset (applied by the loop at the next frame), with its own magnets and ranges"),
     Parameter("/ferro/reset", "f", "reset", "a press (non-zero)", "", "",
               "restart the simulation; a number `0` (a button's release) is ignored", optional=True),
     Parameter("/ferro/pause", "i", "pause", "0, 1", "", "0 (running)", "1 pauses, 0 runs"),

@@ -544,8 +544,12 @@ class MjpegPreview:
     exactly what :meth:`set_stats` got, as JSON.
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 0, quality: int = 80):
+    def __init__(self, host: str = "127.0.0.1", port: int = 0, quality: int = 80, repeat_s: float | None = None):
         self.quality = int(quality)
+        # a viewer whose last JPEG is repeat_s old gets it again (the live show's clock: a build
+        # that holds the frames back must not look like a dead source); None: new frames only
+        self.repeat_s = None if repeat_s is None else float(repeat_s)
+        self.jpegs_repeated = 0
         self._cond = threading.Condition()
         self._frame = None
         self._frame_seq = 0
@@ -653,9 +657,12 @@ class MjpegPreview:
         self._control = (bytes(page), handler)
 
     def set_stats(self, stats: dict) -> None:
-        body = json.dumps(stats, default=str).encode()
+        self.set_stats_json(json.dumps(stats, default=str).encode())
+
+    def set_stats_json(self, body: bytes) -> None:
+        """What /stats.json answers, already JSON."""
         with self._cond:
-            self._stats_json = body
+            self._stats_json = bytes(body)
 
     def _encode_loop(self):
         import cv2
@@ -684,18 +691,26 @@ class MjpegPreview:
             self._viewers += 1
             self._cond.notify_all()
         sent = 0
+        last_t = time.monotonic()
         try:
             h.end_headers()  # the headers are sent here: the viewer may already be gone
             while True:
                 with self._cond:
                     while not self._stop and self._jpeg_seq == sent:
-                        self._cond.wait(timeout=0.5)
+                        wait = 0.5
+                        if self.repeat_s is not None and self._jpeg is not None:
+                            wait = last_t + self.repeat_s - time.monotonic()
+                            if wait <= 0:  # no new frame for repeat_s: the last one again
+                                self.jpegs_repeated += 1
+                                break
+                        self._cond.wait(timeout=min(wait, 0.5))
                     if self._stop:
                         return
                     jpeg, sent = self._jpeg, self._jpeg_seq
                 h.wfile.write(f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(jpeg)}\r\n\r\n"
                               .encode() + jpeg + b"\r\n")
                 h.wfile.flush()
+                last_t = time.monotonic()
         except OSError as e:  # DISCONNECTS, or any other socket error: the viewer is gone
             log.debug("preview: stream viewer %s left: %r", h.client_address[0], e)
         finally:
@@ -753,10 +768,20 @@ class LiveSink:
     that one is dropped (counted in ``drops``): the newest frame always wins. When opening or
     writing fails, the error is logged, the sink is closed, and it is re-opened after a backoff
     that doubles from ``backoff`` up to ``max_backoff`` seconds; frames meanwhile are dropped.
+
+    ``repeat_s`` (the live show: its frame period): the writer keeps its own clock. When no new
+    frame came for ``1.25 * repeat_s`` after the last write, the last frame is written again, then
+    every ``repeat_s`` until a new one comes (counted in ``repeats``): the encoder sees a constant
+    rate and a receiver never a silent source while the show is busy (a build). None: new
+    frames only (nothing is written twice).
     """
 
+    REPEAT_GRACE = 1.25  # the first repeat waits this many periods: a frame a little late is not doubled
+
     def __init__(self, open_sink: Callable[[], object], name: str = "sink", backoff: float = 0.5,
-                 max_backoff: float = 10.0):
+                 max_backoff: float = 10.0, repeat_s: float | None = None):
+        self.repeat_s = None if repeat_s is None else float(repeat_s)
+        self.repeats = 0
         self._open = open_sink
         self.name = name
         self.backoff0, self.max_backoff = float(backoff), float(max_backoff)
@@ -786,7 +811,8 @@ class LiveSink:
 
     def stats(self) -> dict:
         with self._cond:
-            return {"frames_in": self.frames_in, "frames_written": self.frames_written, "drops": self.drops,
+            return {"frames_in": self.frames_in, "frames_written": self.frames_written, "repeats": self.repeats,
+                    "drops": self.drops,
                     "failures": self.failures, "opens": self.opens, "connected": self._sink is not None,
                     "last_error": self.last_error}
 
@@ -804,13 +830,25 @@ class LiveSink:
     def _run(self):
         delay = 0.0
         retry_at = 0.0
+        last = None  # the last frame written, and when; whether that write was a repeat
+        last_t, repeated = 0.0, False
         while True:
+            repeat = False
             with self._cond:
                 while not self._stop and self._pending is None:
-                    self._cond.wait(timeout=0.5)
+                    wait = 0.5
+                    if self.repeat_s is not None and last is not None and self._sink is not None:
+                        wait = last_t + self.repeat_s * (1.0 if repeated else self.REPEAT_GRACE) - time.monotonic()
+                        if wait <= 0:
+                            repeat = True
+                            break
+                    self._cond.wait(timeout=min(wait, 0.5))
                 if self._stop:
                     break
-                frame, self._pending = self._pending, None
+                if repeat:
+                    frame = last
+                else:
+                    frame, self._pending = self._pending, None
             if self._sink is None:
                 if time.monotonic() < retry_at:
                     with self._cond:
@@ -828,8 +866,17 @@ class LiveSink:
                     continue
             try:
                 self._sink.write(frame)
-                self.frames_written += 1
+                if repeat:
+                    self.repeats += 1
+                else:
+                    self.frames_written += 1
                 delay = 0.0
+                if self.repeat_s is not None:
+                    # on the clock's grid: a repeat is due a period after the one before it was due
+                    now = time.monotonic()
+                    due = last_t + self.repeat_s * (1.0 if repeated else self.REPEAT_GRACE)
+                    last_t = max(due, now - self.repeat_s) if repeat else now
+                    last, repeated = frame, repeat
             except Exception as e:
                 self._fail("write", e)
                 delay = min(self.max_backoff, max(self.backoff0, 2 * delay))

@@ -128,8 +128,9 @@ class Show:
     on the main thread) and is counted in ``builds``.
     """
 
-    def __init__(self, build):
+    def __init__(self, build, before_build=None):
         self._build = build  # scene -> Pipeline (not warmed up)
+        self._before_build = before_build  # (scene, why) -> None: called when a build starts
         self.pipes: list = []
         self.scenes: dict[str, tuple] = {}  # preset name -> (path, scene)
         self.builds = 0
@@ -140,6 +141,8 @@ class Show:
         for pipe in ([prefer] if prefer is not None else []) + self.pipes:
             if pipe is not None and pipe.compatible(scene):
                 return pipe
+        if self._before_build is not None:
+            self._before_build(scene, self.why_new(scene, prefer))
         t0 = time.perf_counter()
         pipe = self._build(scene)
         pipe.warm_up()
@@ -147,6 +150,19 @@ class Show:
         self.builds += 1
         self.build_seconds.append(time.perf_counter() - t0)
         return pipe
+
+    def why_new(self, scene, pipe=None) -> str:
+        """Why ``scene`` needs a Pipeline of its own: "new shape: ..." against ``pipe`` (or the
+        first prepared one)."""
+        pipe = pipe if pipe is not None else (self.pipes[0] if self.pipes else None)
+        if pipe is None:
+            return "the first pipeline"
+        a, b = pipe.shape(), pipe.shape(scene)
+        if a != b:
+            return "new shape: " + ", ".join(f"{k}: {va!r} -> {vb!r}" for (k, va), (_, vb) in zip(a, b) if va != vb)
+        from ..engine.simulation import count_fluid_particles
+
+        return f"new shape: {count_fluid_particles(scene)} fluid particles > capacity {pipe.sim.capacity}"
 
     def add(self, path: Path, scene) -> None:
         self.scenes[Path(path).stem] = (Path(path), scene)
@@ -179,6 +195,7 @@ class LiveLoop:
         self.stats_file = stats_file
         self.frame = 0
         self.state = "compiling"
+        self._building_name = None
         # resets, switches, reloads: counts and worst ms per kind, and the last few (bounded: a show
         # of thousands of resets keeps flat memory)
         self.events = collections.deque(maxlen=32)
@@ -192,16 +209,20 @@ class LiveLoop:
         self._audio_cache: dict = {}
         self.pipe = None
         self.health = None  # engine.health.HealthMonitor of the preset that plays (a show goes on: it only warns)
-        self.sinks = []
-        self.preview = None
+        self.outputs = None  # io.outputs.OutputProcess: the stream(s) and the preview, with their own clock
+        self.preview = None  # the same object where there is a preview (its url, its control page)
         self.out_size = self._out_size(self.scene)
         self.stats: dict = self._stats_skeleton()
-        if preview:  # first: /stats.json answers (state "compiling") while the show is prepared
-            from ..io.sinks import MjpegPreview
+        if preview or stream:
+            # first: /stats.json answers (state "compiling") while the show is prepared. In a process
+            # of its own: a build holds this one's GIL for seconds (io/outputs.py), the outputs go on
+            from ..io.outputs import OutputProcess
 
-            host, port = parse_hostport(preview)
-            self.preview = MjpegPreview(host, port)
-            log.warning("preview on %s", self.preview.url)
+            self.outputs = OutputProcess(self.fps, *self.out_size, streams=[stream] if stream else [],
+                                         preview=parse_hostport(preview) if preview else None)
+            if preview:
+                self.preview = self.outputs
+                log.warning("preview on %s", self.preview.url)
         self._publish(quiet=True)
         self._start_osc()  # input that arrives while compiling is kept: its last values apply at frame 0
         if self.preview is not None:
@@ -218,9 +239,7 @@ class LiveLoop:
             self.audio_in = LiveAudioInput.from_scene(self.scene, audio_in, rate=audio_rate, channels=audio_channels,
                                                          fps=self.fps)
             self.audio_in.start()
-        if stream:
-            self._open_stream(stream)
-        self.show = Show(self._new_pipeline)
+        self.show = Show(self._new_pipeline, before_build=self._building)
         self.show_paths = show_presets(self.preset_path, show)
         self._prepare_show()
         self.watcher = PresetWatcher(self.preset_path)
@@ -300,11 +319,33 @@ class LiveLoop:
         self.stats.pop("preparing", None)
         self._play(self.preset_path.stem, self.scene, reason=None)
 
+    def _building(self, scene, why):
+        """A build starts (the one case: a new shape): say so in the stats before it takes the
+        loop's thread. The outputs (their own process) repeat the last frame meanwhile."""
+        if self.state == "compiling":  # the show's first preparation: "preparing" says what
+            return
+        self.state = "building"
+        self.stats["state"] = "building"
+        self.stats["building"] = {"preset": self._building_name or getattr(scene, "name", "?"), "why": why}
+        log.warning("building %s (%s): the outputs repeat the last frame meanwhile",
+                    self.stats["building"]["preset"], why)
+        self._publish(quiet=True)
+
+    def _built(self):
+        if self.stats.pop("building", None) is not None:
+            self.state = "paused" if self.controls.paused else "running"
+            self.stats.update(events=self._events())
+            self._publish(quiet=True)
+
     def _play(self, name, scene, reason, path=None):
         """Make ``scene`` the one that plays, from t = 0, on a prepared pipeline (reset in place)."""
         t0 = time.perf_counter()
         audio = self._audio_driver(scene)  # first: if the track can not be had, nothing has changed
-        pipe = self.show.pipeline_for(scene, prefer=self.pipe)
+        self._building_name = name
+        try:
+            pipe = self.show.pipeline_for(scene, prefer=self.pipe)
+        finally:
+            self._built()
         pipe.reset(scene)
         self.pipe, self.scene = pipe, scene
         if self.health is None:
@@ -368,16 +409,6 @@ class LiveLoop:
 
         names = [Path(p).stem for p in show_presets(self.preset_path, show)]
         self.preview.set_control(control_page.page(dispatch.ranges, names, self._magnets()), handle)
-
-    def _open_stream(self, target):
-        from ..io.sinks import FfmpegSink, LiveSink, RawStdoutSink
-
-        w, h = self.out_size
-        if target == "-":
-            out = sys.stdout.buffer
-            self.sinks.append(LiveSink(lambda: RawStdoutSink(w, h, stream=out), name="stdout"))
-        else:
-            self.sinks.append(LiveSink(lambda: FfmpegSink(target, w, h, self.fps), name=target))
 
     # ---- the loop ----------------------------------------------------------------------
     def _overrides(self, t):
@@ -501,10 +532,8 @@ class LiveLoop:
             window["slow"] += 0 if info.complete else 1
             window["simulated"] += info.simulated
             img = self._upscale(img)
-            for s in self.sinks:
-                s.write(img)
-            if self.preview is not None:
-                self.preview.write(img)
+            if self.outputs is not None:
+                self.outputs.write(img)
             if self.oscquery is not None:  # VALUE as of this frame (a few magnets: cheap)
                 self.oscquery.set_values(self._magnets(), paused)
             if seq_before != lat["seq"]:  # the first frame that reflects a control change
@@ -598,7 +627,8 @@ class LiveLoop:
         return self.osc.counters()
 
     def _stats(self, fps, stage_ms, dropped, latency_ms, window, elapsed):
-        sink_drops = sum(s.stats()["drops"] for s in self.sinks)
+        sinks = self.outputs.sink_stats() if self.outputs is not None else []
+        sink_drops = sum(s["drops"] for s in sinks)
         mag = self.pipe.sim.magnetics
         st = self._stats_skeleton()
         st.update({
@@ -631,7 +661,7 @@ class LiveLoop:
             "show": self.show.names(),
             "events": self._events(),
             "audio_in": None if self.audio_in is None else self.audio_in.stats(),
-            "sinks": [s.stats() for s in self.sinks],
+            "sinks": sinks,
         })
         return st
 
@@ -651,8 +681,8 @@ class LiveLoop:
                 file=sys.stderr,
                 flush=True,
             )
-        if self.preview is not None:
-            self.preview.set_stats(st)
+        if self.outputs is not None:
+            self.outputs.set_stats(st)
         if self.osc is not None and not quiet:
             self.osc.send_status({"fps": st["fps"], "frame": st["frame"], "dropped": st["dropped"]})
         if self.stats_file:
@@ -668,10 +698,8 @@ class LiveLoop:
             self.osc.stop()
         if self.audio_in is not None:
             self.audio_in.close()
-        for s in self.sinks:
-            s.close()
-        if self.preview is not None:
-            self.preview.close()
+        if self.outputs is not None:
+            self.outputs.close()
 
 
 def run_live(args) -> int:

@@ -537,3 +537,119 @@ def test_srt_stream_reaches_an_independent_receiver(mode):
     idx = [int(np.argmax(fr[h // 2, :, 0] > 128)) // 3 for fr in frames]
     assert len(frames) >= n - 5
     assert idx == list(range(len(frames)))
+
+
+class StampSink:
+    def __init__(self):
+        self.writes = []  # (monotonic time, the frame's value)
+
+    def write(self, f):
+        self.writes.append((time.monotonic(), int(f[0, 0, 0])))
+
+    def close(self):
+        pass
+
+
+def test_live_sink_repeats_the_last_frame_on_its_own_clock():
+    # repeat_s (the live show's frame period): no new frame for 1.25 periods -> the last one again,
+    # then every period, so the encoder sees a constant rate while the show is busy (a build)
+    period = 0.1
+    sink = StampSink()
+    live = LiveSink(lambda: sink, name="clock", repeat_s=period)
+    try:
+        for i in range(3):
+            live.write(np.full((2, 2, 3), i, np.uint8))
+            time.sleep(0.05)
+        time.sleep(1.0)  # the show is busy: no frame for 10 periods
+        t_new = time.monotonic()
+        live.write(np.full((2, 2, 3), 7, np.uint8))
+        time.sleep(0.05)
+    finally:
+        live.close()
+    st = live.stats()
+    values = [v for _, v in sink.writes]
+    assert values[:3] == [0, 1, 2] and values[-1] == 7
+    repeats = values[3:-1]
+    assert set(repeats) == {2} and 7 <= len(repeats) <= 11, values  # ~one a period over 1 s
+    assert st["repeats"] == len(repeats) and st["frames_written"] == 4
+    times = [t for t, _ in sink.writes]
+    gaps = [b - a for a, b in zip(times, times[1:])]
+    assert max(gaps) < 2 * period, gaps  # generous: a loaded CI machine
+    t7 = next(t for t, v in sink.writes if v == 7)
+    assert t7 - t_new < 0.05  # a new frame goes out at once, not on the clock's next tick
+
+
+def test_live_sink_without_repeat_writes_each_frame_once():
+    sink = StampSink()
+    live = LiveSink(lambda: sink, name="once")
+    live.write(np.full((2, 2, 3), 1, np.uint8))
+    time.sleep(0.6)
+    live.close()
+    assert [v for _, v in sink.writes] == [1] and live.stats()["repeats"] == 0
+
+
+def read_jpeg_stamps(url, seconds):
+    stamps = []
+    with urllib.request.urlopen(url, timeout=10) as r:
+        buf, t0 = b"", time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            buf += r.read1(65536)
+            while True:
+                a = buf.find(b"\xff\xd8")
+                b = buf.find(b"\xff\xd9", a + 2)
+                if a < 0 or b < 0:
+                    break
+                stamps.append(time.monotonic())
+                buf = buf[b + 2:]
+    return stamps
+
+
+def test_mjpeg_preview_repeats_the_last_jpeg():
+    period = 0.1
+    with MjpegPreview(port=0, repeat_s=period) as pv:
+        h, p = pv.address
+        pv.write(np.zeros((16, 16, 3), np.uint8))  # one frame, then nothing: a viewer still gets one a period
+        stamps = read_jpeg_stamps(f"http://{h}:{p}/stream.mjpg", 1.2)
+    gaps = [b - a for a, b in zip(stamps, stamps[1:])]
+    assert len(stamps) >= 6 and max(gaps) < 2 * period, gaps
+    assert pv.jpegs_repeated >= 5 and pv.frames_encoded == 1  # re-sent, not encoded again
+
+
+def test_output_process_serves_the_preview_and_forwards_control_posts():
+    # the outputs of `ferro-art live` in their own process: frames and stats in through a pipe,
+    # the preview's stats, stream (repeated on its clock) and control posts (handed back) out
+    import json
+
+    from ferro_art.io.outputs import OutputProcess
+
+    posts = []
+
+    def handler(address, args):
+        posts.append((address, args))
+        return address.startswith("/ferro/"), "" if address.startswith("/ferro/") else "unknown address"
+
+    out = OutputProcess(10.0, 32, 16, preview=("127.0.0.1", 0))
+    try:
+        assert out.url.startswith("http://127.0.0.1:") and out.pid != os.getpid()
+        out.set_stats({"state": "building", "building": {"preset": "a", "why": "new shape: ..."}})
+        out.set_control(b"<html>control</html>", handler)
+        out.write(np.full((16, 32, 3), 200, np.uint8))
+        h, p = out.address
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 10:
+            with urllib.request.urlopen(f"http://{h}:{p}/stats.json", timeout=5) as r:
+                st = json.loads(r.read())
+            if st.get("state") == "building":
+                break
+            time.sleep(0.05)
+        assert st["building"]["why"] == "new shape: ..."
+        stamps = read_jpeg_stamps(f"http://{h}:{p}/stream.mjpg", 1.0)
+        assert len(stamps) >= 5  # one frame written, a JPEG a period
+        req = urllib.request.Request(f"http://{h}:{p}/osc", data=json.dumps({"address": "/ferro/reset", "args": []}).encode(),
+                                     method="POST")
+        with urllib.request.urlopen(req, timeout=10) as r:
+            assert json.loads(r.read())["accepted"] is True
+        assert posts == [("/ferro/reset", [])]
+    finally:
+        out.close()
+    assert out._proc.returncode == 0

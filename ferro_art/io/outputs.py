@@ -65,9 +65,9 @@ def read_message(f):
 
 def write_message(fd, kind: bytes, *parts) -> None:
     """One message on a raw file descriptor (every byte written: os.write may be partial)."""
-    n = sum(len(p) for p in parts)
-    for p in (_HEAD.pack(kind, n),) + parts:
-        mv = memoryview(p).cast("B")
+    views = [memoryview(p).cast("B") for p in parts]
+    n = sum(v.nbytes for v in views)
+    for mv in [memoryview(_HEAD.pack(kind, n))] + views:
         while mv:
             mv = mv[os.write(fd, mv):]
 

@@ -56,7 +56,7 @@ class Receivers:
         self.w, self.h = w, h
         self.ff = subprocess.Popen(
             [get_ffmpeg_exe(), "-hide_banner", "-nostdin", "-loglevel", "error", "-fflags", "nobuffer",
-             "-flags", "low_delay", "-f", "mpegts", "-i", f"udp://127.0.0.1:{udp_port}?overrun_nonfatal=1&fifo_size=100000",
+             "-flags", "low_delay", "-analyzeduration", "1000000", "-f", "mpegts", "-i", f"udp://127.0.0.1:{udp_port}?overrun_nonfatal=1&fifo_size=100000",
              "-fps_mode", "passthrough", "-f", "rawvideo", "-pix_fmt", "rgb24", "pipe:1"],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, bufsize=0)
         threading.Thread(target=self._read_udp, daemon=True).start()
@@ -159,9 +159,14 @@ def main():
         time.sleep(4.0)
         t_req = time.monotonic()
         (tmp / "a.toml").write_text(past_capacity(base))
-        while stats()["events"]["builds"] == builds0:
-            if time.monotonic() - t_req > 300:
-                raise SystemExit("no build in 300 s")
+        while True:
+            try:  # (before issue 22 /stats.json did not answer while the loop built: that is measured too)
+                if stats()["events"]["builds"] != builds0:
+                    break
+            except OSError:
+                pass
+            if time.monotonic() - t_req > 400:
+                raise SystemExit("no build in 400 s")
             time.sleep(0.2)
         t_built = time.monotonic()
         time.sleep(4.0)
@@ -181,8 +186,7 @@ def main():
         print(f"  {name}: max gap before {before[0] * 1e3:.0f} ms ({before[1]} frames), from the reload to 4 s after "
               f"the build {during[0] * 1e3:.0f} ms ({during[1]} frames, {during[1] / (t_end - t_req):.2f} fps); "
               f"period {period * 1e3:.0f} ms")
-    seen = sorted({(s, json.dumps(b)) for _, _, s, b, _ in states if t_req <= _ <= t_end} if False else
-                  {(s, json.dumps(b)) for t, _, s, b, _ in states if t >= t_req})
+    seen = sorted({(s, json.dumps(b)) for t, _, s, b, _ in states if t >= t_req})
     slow = max((d for t, d, *_ in states if t >= t_req), default=float("nan"))
     print(f"  /stats.json after the reload: {seen}; slowest answer {slow * 1e3:.0f} ms")
     print(f"  live exit {proc.returncode}; receiver ffmpeg errors: {b''.join(rx.err).decode()[-300:]!r}")

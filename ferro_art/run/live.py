@@ -4,7 +4,9 @@ Each frame, on a monotonic clock at the target rate:
     input (OSC, audio envelope) -> controls -> magnets -> SPH + magnetics -> spikes -> render -> sinks
 The simulation advances 1/fps of simulated time per frame, but spends at most its share of the
 frame budget: when the CPU can not keep up, fewer substeps run (slow motion) rather than fewer
-frames. Sinks are non-blocking (latest frame wins, drops counted). Only what the scene and the
+frames. Sinks are non-blocking (latest frame wins, drops counted) and live, with the preview, in
+a process of their own (io/outputs.py) that repeats the last frame on the preset's clock while no
+new one comes (a build: the stream never stops). Only what the scene and the
 flags ask for is started: no [inputs.osc] and no --osc -> no OSC server; no audio -> no decoder.
 
 What is driven by time besides the fluid (the spikes' growth and decay, the track's envelope of
@@ -125,7 +127,9 @@ class Show:
     reset (ms), never a build, for any scene prepared here. A scene of a new shape (a reload
     that changed the particle count, the container, the frame size or the grid) is the one
     case that builds: ``prepare`` runs on the loop's thread (Taichi compiles and allocates only
-    on the main thread) and is counted in ``builds``.
+    on the main thread) and is counted in ``builds``. ``before_build(scene, why)`` is called as
+    it starts ("new shape: ..."): the loop says "building" in its stats, the outputs (another
+    process: the build holds this one's GIL) repeat the last frame meanwhile.
     """
 
     def __init__(self, build, before_build=None):

@@ -574,7 +574,7 @@ def test_live_sink_repeats_the_last_frame_on_its_own_clock():
     assert st["repeats"] == len(repeats) and st["frames_written"] == 4
     times = [t for t, _ in sink.writes]
     gaps = [b - a for a, b in zip(times, times[1:])]
-    assert max(gaps) < 2 * period, gaps  # generous: a loaded CI machine
+    assert max(gaps) < 2.2 * period, gaps  # 1.75 periods at worst by design (frames that came early), + a loaded CI machine
     t7 = next(t for t, v in sink.writes if v == 7)
     assert t7 - t_new < 0.05  # a new frame goes out at once, not on the clock's next tick
 
@@ -653,3 +653,25 @@ def test_output_process_serves_the_preview_and_forwards_control_posts():
     finally:
         out.close()
     assert out._proc.returncode == 0
+
+
+def test_live_sink_repeats_fill_a_slow_show_to_its_rate_not_beyond():
+    # a show slower than its rate (a frame every 1.5 periods): the repeats fill it up to the rate,
+    # they do not come on top of its frames (which would run the encoder's timeline ahead)
+    period = 0.1
+    sink = StampSink()
+    live = LiveSink(lambda: sink, name="slow-show", repeat_s=period)
+    try:
+        t0 = time.monotonic()
+        k = 0
+        while time.monotonic() - t0 < 3.0:
+            live.write(np.full((2, 2, 3), k % 250, np.uint8))
+            k += 1
+            time.sleep(1.5 * period)
+        t1 = time.monotonic()
+    finally:
+        live.close()
+    n = sum(1 for t, _ in sink.writes if t0 <= t <= t1)
+    rate = n / (t1 - t0)
+    assert live.stats()["frames_written"] == k and live.stats()["repeats"] > 0
+    assert 0.85 / period <= rate <= 1.15 / period, f"{rate:.2f} writes/s, the rate is {1 / period:g}"

@@ -186,6 +186,9 @@ def main():
         print(f"  {name}: max gap before {before[0] * 1e3:.0f} ms ({before[1]} frames), from the reload to 4 s after "
               f"the build {during[0] * 1e3:.0f} ms ({during[1]} frames, {during[1] / (t_end - t_req):.2f} fps); "
               f"period {period * 1e3:.0f} ms")
+        s = [x for x in st if t_req <= x <= t_end]
+        long_ = [(round((a_ - t_req), 2), round((b - a_) * 1e3)) for a_, b in zip(s, s[1:]) if b - a_ > 1.5 * period]
+        print(f"    gaps > 1.5 periods: {len(long_)} (s after the reload, ms): {long_[:12]}")
     seen = sorted({(s, json.dumps(b)) for t, _, s, b, _ in states if t >= t_req})
     slow = max((d for t, d, *_ in states if t >= t_req), default=float("nan"))
     print(f"  /stats.json after the reload: {seen}; slowest answer {slow * 1e3:.0f} ms")

@@ -546,8 +546,9 @@ class MjpegPreview:
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, quality: int = 80, repeat_s: float | None = None):
         self.quality = int(quality)
-        # a viewer whose last JPEG is repeat_s old gets it again (the live show's clock: a build
-        # that holds the frames back must not look like a dead source); None: new frames only
+        # a viewer gets the last JPEG again when no new one came on the clock of repeat_s (the live
+        # show's period, the grid of LiveSink: a build that holds the frames back must not look like
+        # a dead source); None: new frames only
         self.repeat_s = None if repeat_s is None else float(repeat_s)
         self.jpegs_repeated = 0
         self._cond = threading.Condition()
@@ -691,15 +692,15 @@ class MjpegPreview:
             self._viewers += 1
             self._cond.notify_all()
         sent = 0
-        last_t = time.monotonic()
+        due = None  # the repeat clock's grid (as LiveSink's): when the next JPEG is due
         try:
             h.end_headers()  # the headers are sent here: the viewer may already be gone
             while True:
                 with self._cond:
                     while not self._stop and self._jpeg_seq == sent:
                         wait = 0.5
-                        if self.repeat_s is not None and self._jpeg is not None:
-                            wait = last_t + self.repeat_s - time.monotonic()
+                        if self.repeat_s is not None and self._jpeg is not None and due is not None:
+                            wait = due + LiveSink.REPEAT_GRACE * self.repeat_s - time.monotonic()
                             if wait <= 0:  # no new frame for repeat_s: the last one again
                                 self.jpegs_repeated += 1
                                 break
@@ -710,7 +711,10 @@ class MjpegPreview:
                 h.wfile.write(f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(jpeg)}\r\n\r\n"
                               .encode() + jpeg + b"\r\n")
                 h.wfile.flush()
-                last_t = time.monotonic()
+                if self.repeat_s is not None:
+                    now = time.monotonic()
+                    due = now + self.repeat_s if due is None else \
+                        min(max(due + self.repeat_s, now), now + LiveSink.REPEAT_LEAD * self.repeat_s)
         except OSError as e:  # DISCONNECTS, or any other socket error: the viewer is gone
             log.debug("preview: stream viewer %s left: %r", h.client_address[0], e)
         finally:

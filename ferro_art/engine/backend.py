@@ -135,8 +135,39 @@ def init(arch: str = "auto", *, debug: bool = False) -> str:
         return _init(arch, debug)
 
 
+# ---- what compiling costs --------------------------------------------------------------------------
+# Most of a start (and of the test suite) is Taichi compiling kernels. Two parts of it buy nothing on
+# the CPU backend, measured on test_small.toml's first frame with an empty kernel cache (2-core VM):
+# - Taichi's own IR optimizer ("advanced_optimization") before LLVM: 34.8 -> 17.9 s of CPU to compile,
+#   and the live preset's step and render cost the same within noise (two A/B pairs), since LLVM's
+#   -O3 after it does the same folding. Left on for the GPU backends (unmeasured there; SPIR-V has no
+#   LLVM behind it). TI_ADVANCED_OPTIMIZATION=1 in the environment restores it.
+# - the source position of every AST node, formatted with carets by textwrap in case that node fails
+#   to compile: 3.5 of a warm start's 15 s. A plain "File, line, in kernel:" + the source line says
+#   the same where it matters (a compile error); --debug keeps Taichi's full form.
+
+def _plain_source_position(ctx, node) -> str:
+    return (f'File "{ctx.file}", line {node.lineno + ctx.lineno_offset}, in {ctx.func.func.__name__}:\n'
+            f"{ctx.src[node.lineno - 1]}\n")
+
+
+def _cheaper_compiles(arch: str, debug: bool) -> dict:
+    """ti.init options that make compiling cheaper, and the position formatter swapped in (see above)."""
+    if not debug:
+        try:
+            from taichi.lang.ast import ast_transformer_utils as astu
+
+            if hasattr(astu.ASTTransformerContext, "get_pos_info"):
+                astu.ASTTransformerContext.get_pos_info = _plain_source_position
+        except ImportError:  # another Taichi layout: keep its own
+            pass
+    if arch == "cpu" and "TI_ADVANCED_OPTIMIZATION" not in os.environ:
+        return {"advanced_optimization": False}
+    return {}
+
+
 def _start(arch: str, debug: bool) -> str:
-    ti.init(arch=getattr(ti, arch), default_fp=ti.f32, random_seed=0, debug=debug)
+    ti.init(arch=getattr(ti, arch), default_fp=ti.f32, random_seed=0, debug=debug, **_cheaper_compiles(arch, debug))
     got = str(ti.lang.impl.current_cfg().arch).rsplit(".", 1)[-1]  # Taichi's own fallback shows here
     return "cpu" if got in ("x64", "arm64") else got
 

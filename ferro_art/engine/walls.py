@@ -87,12 +87,16 @@ def wall_tables_np(h: float, spacing: float, samples: int = TABLE, fine: int = 2
 EDGE_TABLE = 64  # samples per axis of the edge correction over [0, h]^2
 
 
-def edge_tables_np(h: float, spacing: float, samples: int = EDGE_TABLE, fine: int = 4000) -> np.ndarray:
+def edge_tables_np(h: float, spacing: float, samples: int = EDGE_TABLE, fine: int = 1000) -> np.ndarray:
     """(samples + 1, samples + 1, 3): the image solid outside *two* walls, which the two planes'
     maps both count: Q(d1, d2) and its derivatives dQ/dd1, dQ/dd2 (numpy; subtracted per edge).
 
     The image there is the lattice rows at ((k + 1/2) dx, (l + 1/2) dx) beyond both walls, each smeared
-    along the edge: Q = dx^2 sum_kl L(sqrt(s_k^2 + s_l^2)), L(rho) = int W(sqrt(rho^2 + t^2)) dt."""
+    along the edge: Q = dx^2 sum_kl L(sqrt(s_k^2 + s_l^2)), L(rho) = int W(sqrt(rho^2 + t^2)) dt.
+
+    ``fine``: trapezoid samples per axis of L's (fine + 1)^2 grid. 1000 is within 3e-6 of the table
+    at 4000 (relative to its largest value; measured at h = 2 dx) and costs 0.06 s instead of 1.8 s
+    of every start."""
     rho = np.linspace(0.0, h, fine + 1)
     t = np.linspace(0.0, h, fine + 1)
     R, T = np.meshgrid(rho, t, indexing="ij")

@@ -240,6 +240,14 @@ def cmd_live(args) -> int:
     return run_live(args)
 
 
+def cmd_warm(args) -> int:
+    from .run.live import run_warm
+
+    if args.render_scale is not None and not (0.05 <= args.render_scale <= 1.0):
+        return _fail(f"--render-scale must be in 0.05..1, got {args.render_scale}")
+    return run_warm(args)
+
+
 def cmd_report(args) -> int:
     import importlib
 
@@ -354,6 +362,17 @@ def build_parser() -> argparse.ArgumentParser:
                          "stats have the frame's, the simulation's and the render's wall ms only")
     lv.add_argument("--arch", choices=ARCH_CHOICES, default="auto")
     lv.set_defaults(func=cmd_live)
+
+    wm = sub.add_parser("warm", help="prepare the show `live PRESET` would (same options), filling the kernel "
+                                     "cache, and exit: the show then starts in seconds")
+    wm.add_argument("preset", help="preset TOML file: the show's first preset")
+    wm.add_argument("--show", nargs="+", default=None, metavar="PRESET",
+                    help="the show's other presets, as given to live (default: every *.toml beside the preset)")
+    wm.add_argument("--size", type=_size, default=None, help="output size WxH, as given to live")
+    wm.add_argument("--render-scale", type=float, default=None, help="as given to live")
+    wm.add_argument("--fps", type=float, default=None, help="as given to live")
+    wm.add_argument("--arch", choices=ARCH_CHOICES, default="auto")
+    wm.set_defaults(func=cmd_warm)
 
     sw = sub.add_parser("sweep", help="render every combination of preset values (--set KEY=v1,v2,...), here or on Ray")
     sw.add_argument("preset", help="preset TOML file")

@@ -180,7 +180,10 @@ class LiveLoop:
     def __init__(self, preset_path, arch="auto", fps=None, osc=None, preview=None, stream=None, size=None,
                  frames=None, seconds=None, stats_file=None, render_scale=None, show=None,
                  audio_in=None, audio_rate=48000, audio_channels=1, stop_event=None, oscquery=None,
-                 profile=False):
+                 profile=False, serve=True):
+        """``serve`` False: prepare the show (every pipeline built and warmed up, in the order a show
+        with these arguments builds them) and start nothing else: no outputs, no OSC, no sound in
+        (``ferro-art warm``: fills Taichi's kernel cache ahead of the show, run_warm)."""
         self.preset_path = Path(preset_path)
         self.profile = bool(profile)  # per-stage times (ti.sync at every stage): --profile only
         self._clock_t0 = None  # the wall clock's start (monotonic): the first frame after a play or reset
@@ -220,7 +223,7 @@ class LiveLoop:
         self.preview = None  # the same object where there is a preview (its url, its control page)
         self.out_size = self._out_size(self.scene)
         self.stats: dict = self._stats_skeleton()
-        if preview or stream:
+        if serve and (preview or stream):
             # first: /stats.json answers (state "compiling") while the show is prepared. In a process
             # of its own: a build holds this one's GIL for seconds (io/outputs.py), the outputs go on
             from ..io.outputs import OutputProcess
@@ -231,7 +234,8 @@ class LiveLoop:
                 self.preview = self.outputs
                 log.warning("preview on %s", self.preview.url)
         self._publish(quiet=True)
-        self._start_osc()  # input that arrives while compiling is kept: its last values apply at frame 0
+        if serve:
+            self._start_osc()  # input that arrives while compiling is kept: its last values apply at frame 0
         if self.preview is not None:
             self._start_control_page(show)
         if oscquery is not None and self.osc is not None:
@@ -240,7 +244,7 @@ class LiveLoop:
             host, port = parse_hostport(oscquery)
             self.oscquery = OscQueryServer(self.osc.port, self.osc.ranges, host=host, port=port).start()
             self.oscquery.set_values(self._magnets(), self.controls.paused)
-        if audio_in is not None:
+        if serve and audio_in is not None:
             from ..io.audio_in import LiveAudioInput
 
             self.audio_in = LiveAudioInput.from_scene(self.scene, audio_in, rate=audio_rate, channels=audio_channels,
@@ -780,3 +784,26 @@ def run_live(args) -> int:
             loop.close()
         for s, h in old.items():
             signal.signal(s, h)
+
+
+def run_warm(args) -> int:
+    """``ferro-art warm PRESET``: prepare the show that ``live PRESET`` with the same --show, --size,
+    --render-scale, --fps and --arch would prepare, then exit: Taichi's offline cache then holds
+    every kernel it compiles, and the show starts from the cache.
+
+    Why the same arguments: Taichi keys a cached kernel by the fields it touches, and those are
+    numbered in the order a process allocates them, so a cache entry fits the process that builds
+    the same pipelines in the same order (a show's first preset, then the others, by name)."""
+    import taichi as ti
+
+    t0 = time.perf_counter()
+    loop = LiveLoop(args.preset, arch=args.arch, fps=args.fps, size=args.size, render_scale=args.render_scale,
+                    show=getattr(args, "show", None), serve=False)
+    try:
+        cache = ti.lang.impl.current_cfg().offline_cache_file_path
+        print(f"warm: {len(loop.show.names())} preset(s) of {loop.preset_path.name}'s show prepared "
+              f"({loop.show.builds} pipeline(s) built) in {time.perf_counter() - t0:.1f} s; "
+              f"kernel cache: {cache}", file=sys.stderr)
+    finally:
+        loop.close()
+    return 0

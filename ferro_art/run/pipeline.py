@@ -108,6 +108,7 @@ class Pipeline:
             self.sim.step(max_dt=dt)
         if self.renderer is not None:
             self.render(dt)
+        self.sim.velocities()  # the health check's read-back, once per frame (engine/health.py)
         self.reset()
         self.resets -= 1
         return time.perf_counter() - t0

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from . import __version__
-from .scene import PresetError, load_preset
+from .scene import PresetError, load_preset, section_defaults
 
 ARCH_CHOICES = ("auto", "cuda", "metal", "vulkan", "cpu")  # engine/backend.py ARCHES (not imported here: it imports taichi)
 
@@ -44,8 +44,7 @@ def cmd_simulate(args) -> int:
     from .run.offline import simulate_to_frames
 
     out = Path(args.out)
-    fps = args.fps if args.fps else (scene.render.fps if scene.render else 30.0)
-    seconds = args.seconds if args.seconds is not None else (scene.output.seconds if scene.output else 2.0)
+    fps, seconds = _rate_and_length(args, scene)
     health = _health(scene)
     if args.cache is not None:
         from .run.cache import simulate_to_cache
@@ -102,17 +101,20 @@ def _cluster_args(args):
     return None
 
 
-def _clip(args, scene):
-    """(fps, frames, output path) of a render: the flags, else the preset's [output], else 10 s
-    to out/PRESET.mp4."""
-    from .run.pipeline import render_settings
+def _rate_and_length(args, scene):
+    """(fps, seconds): the flags, else the preset's [render] fps and [output] seconds, else the
+    schema's defaults of those sections (simulate and render alike: a cache simulated without
+    --seconds holds the frames a render without it wants)."""
+    fps = args.fps or (scene.render or section_defaults("render")).fps
+    seconds = args.seconds if args.seconds is not None else (scene.output or section_defaults("output")).seconds
+    return fps, seconds
 
-    fps = args.fps or render_settings(scene).fps
-    if args.frames is not None:
-        frames = args.frames
-    else:
-        seconds = args.seconds if args.seconds is not None else (scene.output.seconds if scene.output else 10.0)
-        frames = max(1, int(round(seconds * fps)))
+
+def _clip(args, scene):
+    """(fps, frames, output path) of a render: the flags, else the preset's [render] and [output],
+    else the schema's defaults, to out/PRESET.mp4."""
+    fps, seconds = _rate_and_length(args, scene)
+    frames = args.frames if args.frames is not None else max(1, int(round(seconds * fps)))
     out = args.out or (scene.output.path if scene.output and scene.output.path else f"out/{Path(args.preset).stem}.mp4")
     return fps, frames, out
 
@@ -282,8 +284,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate", help="simulate a preset and write particle frames (no renderer)")
     s.add_argument("preset", help="preset TOML file")
-    s.add_argument("--seconds", type=float, default=None, help="simulated seconds (default: output.seconds or 2)")
-    s.add_argument("--fps", type=float, default=None, help="frames per simulated second (default: render.fps or 30)")
+    s.add_argument("--seconds", type=float, default=None, help="simulated seconds (default: output.seconds)")
+    s.add_argument("--fps", type=float, default=None, help="frames per simulated second (default: render.fps)")
     s.add_argument("--out", default="out/frames", help="output directory (default: out/frames)")
     s.add_argument("--cache", default=None, metavar="DIR",
                    help="write a frame cache instead (docs/cache.md): per output frame what the renderer needs, "
@@ -382,7 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", default="out/sweep", help="folder for the videos and summary.csv / summary.md (default: out/sweep)")
     g = sw.add_mutually_exclusive_group()
     g.add_argument("--frames", type=int, default=None, help="frames per job")
-    g.add_argument("--seconds", type=float, default=None, help="seconds per job (default: output.seconds, else 10)")
+    g.add_argument("--seconds", type=float, default=None, help="seconds per job (default: output.seconds)")
     sw.add_argument("--size", type=_size, default=None, help="frame size WxH (default: the preset's)")
     sw.add_argument("--fps", type=float, default=None, help="frames per second (default: render.fps)")
     sw.add_argument("--workers", type=int, default=None, metavar="N", help="run the jobs on Ray, N at a time on this machine (default: one after another here)")

@@ -43,6 +43,10 @@ from pathlib import Path
 import numpy as np
 
 from ferro_art.io import ffmpeg_exe
+from ferro_art.scene import section_defaults
+
+# [inputs.audio] without a key takes the schema's value; every default below is read from here
+AUDIO_DEFAULTS = section_defaults("inputs.audio")
 
 BANDS = {"low": (20.0, 250.0), "mid": (250.0, 2000.0), "high": (2000.0, 16000.0)}
 FEATURES = ("rms", "envelope", "low", "mid", "high", "onset")
@@ -232,7 +236,8 @@ def raw_features(samples: np.ndarray, rate: int, fps: float) -> dict[str, np.nda
     return {"rms": rms, **bands, "onset": flux}
 
 
-def audio_features(samples, rate, fps, attack=0.01, release=0.2, gain=1.0, threshold=0.0) -> dict[str, np.ndarray]:
+def audio_features(samples, rate, fps, attack=AUDIO_DEFAULTS.attack, release=AUDIO_DEFAULTS.release,
+                   gain=AUDIO_DEFAULTS.gain, threshold=AUDIO_DEFAULTS.threshold) -> dict[str, np.ndarray]:
     """Per-frame features, name -> (n_frames,) float64 array in 0..1 (see the module docstring)."""
     if not (fps > 0 and rate > 0):
         raise ValueError(f"rate and fps must be positive, got rate={rate}, fps={fps}")
@@ -251,36 +256,30 @@ def audio_features(samples, rate, fps, attack=0.01, release=0.2, gain=1.0, thres
 # Driver
 # ---------------------------------------------------------------------------------------
 def _cfg_get(cfg, key):
-    from ferro_art.scene.schema import REQUIRED, SCHEMA
-
-    spec = SCHEMA.keys["inputs"].keys["audio"].keys[key]
     try:
         v = cfg[key]
     except (KeyError, TypeError):
         v = getattr(cfg, key, None)
-    if v is None:
-        if spec.default is REQUIRED:
-            raise AudioError(f"inputs.audio.{key} is required")
-        v = spec.default
-    return v
+    return AUDIO_DEFAULTS[key] if v is None else v
 
 
 @dataclass(frozen=True)
 class AudioMapping:
     """Every key of [inputs.audio] but ``file``: which feature, how it is shaped, where it goes.
 
-    ``cfg`` may be a dict, a loaded-preset record or ``None``; absent keys take the schema defaults.
+    ``cfg`` may be a dict, a loaded-preset record or ``None``; absent keys take the schema defaults
+    (:meth:`from_cfg`: this record has none of its own).
     """
 
-    feature: str = "envelope"
-    magnet: int = 0
-    target: str = "strength"
-    lo: float = 0.0
-    hi: float = 1.0
-    attack: float = 0.01
-    release: float = 0.2
-    gain: float = 1.0
-    threshold: float = 0.0
+    feature: str
+    magnet: int
+    target: str
+    lo: float
+    hi: float
+    attack: float
+    release: float
+    gain: float
+    threshold: float
 
     @classmethod
     def from_cfg(cls, cfg) -> "AudioMapping":

@@ -87,7 +87,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..scene import section_defaults
 from .audio import (
+    AUDIO_DEFAULTS,
     BANDS,
     FEATURES,
     AudioError,
@@ -172,7 +174,8 @@ class StreamFeatures:
     """:func:`ferro_art.io.audio.audio_features`, incrementally: :meth:`push` mono float32
     samples in blocks of any size and get the frames they complete (see the module docstring)."""
 
-    def __init__(self, rate: int, fps: float, attack=0.01, release=0.2, gain=1.0, threshold=0.0,
+    def __init__(self, rate: int, fps: float, attack=AUDIO_DEFAULTS.attack, release=AUDIO_DEFAULTS.release,
+                 gain=AUDIO_DEFAULTS.gain, threshold=AUDIO_DEFAULTS.threshold,
                  norm_window: float | None = 300.0, floor_db: float | None = -40.0, reference: dict | None = None):
         if not (fps > 0 and rate > 0):
             raise ValueError(f"rate and fps must be positive, got rate={rate}, fps={fps}")
@@ -363,9 +366,9 @@ class LiveAudioInput:
     def from_scene(cls, scene, source="-", rate: int = 48000, channels: int = 1, fps: float | None = None,
                    **kw) -> "LiveAudioInput":
         """From a loaded scene: its ``[inputs.audio]`` mapping (schema defaults without one),
-        ``fps`` (default: render.fps, else 30; pass the loop's own when it differs). Not started:
-        call :meth:`start`."""
-        fps = fps or (scene.render.fps if getattr(scene, "render", None) else 30.0)
+        ``fps`` (default: render.fps, the schema's without [render]; pass the loop's own when it
+        differs). Not started: call :meth:`start`."""
+        fps = fps or (getattr(scene, "render", None) or section_defaults("render")).fps
         kw.setdefault("start", False)
         return cls(_scene_audio(scene), fps, source, rate, channels, **kw)
 

@@ -70,8 +70,11 @@ from typing import Sequence
 
 from ferro_art.controls import Controls
 from ferro_art.io import parameters
+from ferro_art.scene import section_defaults
 
 log = logging.getLogger(__name__)
+
+OSC_DEFAULTS = section_defaults("inputs.osc")  # the schema's [inputs.osc]: a server built without them
 
 MAX_PACKET = 16384  # bytes; a control surface sends < 1500 (one MTU). Bigger ones are refused.
 MAX_DEPTH = 8  # nesting of bundles
@@ -429,8 +432,9 @@ def _udp_socket_stats(sock: socket.socket) -> tuple[int, int] | None:
 class OscServer:
     """Receives OSC on ``host:port`` (port 0: an ephemeral port, see :attr:`address`)."""
 
-    def __init__(self, controls: Controls, ranges: Sequence[MagnetRanges], host: str = "127.0.0.1", port: int = 9000,
-                 status_host: str = "", status_port: int = 9001, receiver: str | None = None,
+    def __init__(self, controls: Controls, ranges: Sequence[MagnetRanges], host: str = OSC_DEFAULTS.host,
+                 port: int = OSC_DEFAULTS.port, status_host: str = OSC_DEFAULTS.status_host,
+                 status_port: int = OSC_DEFAULTS.status_port, receiver: str | None = None,
                  rcvbuf: int | None = None):
         self.controls = controls
         self.ranges = list(ranges)  # the playing preset's, one per magnet: swapped whole (set_ranges)

@@ -18,25 +18,18 @@ import taichi as ti
 
 from .. import spikes as sp
 from ..engine import pool
+from ..scene import section_defaults, with_changes
 from .camera import auto_camera
 from .params import FrameParams
 from .raymarch import RayMarcher
 from .spike_grid import SpikeGrid
 from .surface import SurfaceGrid
 
-# stands in for the spike model while a scene has none (the spike grid keeps its fields)
-_NO_SPIKES = sp.spike_model(
-    dict(rest_density=1200.0, outer_density=1.2, surface_tension=0.025, susceptibility=1.0),
-    dict(enabled=True, beta=0.3, pattern="auto", square_above=3.0, wavelength_exponent=0.25,
-         time_constant=0.15, hysteresis=0.1))
+# stands in for the spike model while a scene has none (the spike grid keeps its fields): the
+# schema's default fluid and spikes, never drawn (spikes_enabled is False then)
+_NO_SPIKES = sp.spike_model(section_defaults("material"), with_changes(section_defaults("spikes"), enabled=True))
 FLATTEN = 2.5  # sigma of the wide surface field, in particle spacings (surface.SurfaceGrid)
 _PATTERNS = {"auto": 0, "hexagonal": 1, "square": 2}
-
-
-def _get(cfg, key, default):
-    if cfg is None:
-        return default
-    return getattr(cfg, key, default) if not isinstance(cfg, dict) else cfg.get(key, default)
 
 
 def estimate_spacing(positions) -> float:
@@ -189,19 +182,22 @@ class Renderer:
         return t0
 
     # ------------------------------------------------------------------ API
-    def render(self, x_field, n, h_field=None, t=0.0, dt=1.0 / 30.0):
+    def render(self, x_field, n, h_field=None, t=0.0, dt=None):
         """Frame of the first n particles of x_field (ti.Vector.field(3, f32), m).
 
         h_field: ti.Vector.field(3, f32) of the field H (A/m) at the particles, or None (no
-        spikes); dt advances the spike growth/decay state. Returns (height, width, 3) uint8.
+        spikes); dt advances the spike growth/decay state (None: one frame of render.fps).
+        Returns (height, width, 3) uint8.
         """
         reach = self.update_state(x_field, n, h_field, dt)
         return self.march(reach)
 
-    def update_state(self, x_field, n, h_field=None, dt=1.0 / 30.0) -> float:
+    def update_state(self, x_field, n, h_field=None, dt=None) -> float:
         """The first half of :meth:`render`: the surface grid from the positions and the spike
         state advanced by dt (the camera aimed on the first frame). Returns the spikes' reach (m)."""
         n = int(n)
+        if dt is None:
+            dt = 1.0 / float(self.cfg.fps)
         if self.surface is None or self.camera is None:
             pos = x_field.to_numpy()[:n] if n > 0 else np.zeros((0, 3))
             if self.surface is None:
@@ -270,7 +266,7 @@ class Renderer:
 
     reset = reset_spikes  # the renderer's only time-dependent state is the spikes'
 
-    def render_numpy(self, positions, h=None, t=0.0, dt=1.0 / 30.0):
+    def render_numpy(self, positions, h=None, t=0.0, dt=None):
         """Convenience: positions (n, 3) and optional field h (n, 3) as numpy arrays."""
         positions = np.asarray(positions, np.float32)
         n = len(positions)

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ..controls import Controls, resolve_overrides
-from ..scene import PresetError, load_preset
+from ..scene import PresetError, load_preset, section_defaults
 from ..scene.animation import magnet_states
 from .pipeline import Pipeline
 
@@ -192,10 +192,9 @@ class LiveLoop:
         self.scene = load_preset(self.preset_path)
         self.arch = arch
         self.size = size
-        if render_scale is None:
-            render_scale = self.scene.render.live_scale if self.scene.render else 1.0
-        self.render_scale = float(render_scale)
-        self.fps = float(fps or (self.scene.render.fps if self.scene.render else 30.0))
+        render_cfg = self.scene.render or section_defaults("render")  # no [render]: the schema's
+        self.render_scale = float(render_scale if render_scale is not None else render_cfg.live_scale)
+        self.fps = float(fps or render_cfg.fps)
         self.max_frames = frames if frames is not None else (int(seconds * self.fps) if seconds else None)
         self.controls = Controls()
         self.stop_event = stop_event or threading.Event()
@@ -260,8 +259,10 @@ class LiveLoop:
 
     # ---- assembly --------------------------------------------------------------------
     def _out_size(self, scene):
-        w, h = self.size if self.size else (None, None)
-        return (w or (scene.render.width if scene.render else 640), h or (scene.render.height if scene.render else 360))
+        if self.size:
+            return tuple(self.size)
+        cfg = scene.render or section_defaults("render")
+        return cfg.width, cfg.height
 
     def _new_pipeline(self, scene):
         cfg_w, cfg_h = self._out_size(scene)
@@ -441,11 +442,10 @@ class LiveLoop:
             return  # the scene asks for no OSC: no server, no thread, no socket
         from ..io.osc import OscServer, ranges_from_scene
 
+        cfg = cfg or section_defaults("inputs.osc")  # --osc without [inputs.osc]: its status keys' defaults
         host, port = parse_hostport(spec) if spec else (cfg.host, cfg.port)
-        status_host = cfg.status_host if cfg is not None else ""
-        status_port = cfg.status_port if cfg is not None else 9001
         self.osc = OscServer(self.controls, ranges_from_scene(self.scene), host=host, port=port,
-                             status_host=status_host, status_port=status_port).start()
+                             status_host=cfg.status_host, status_port=cfg.status_port).start()
         log.warning("OSC on %s:%d", *self.osc.address)
 
     def _start_control_page(self, show):

@@ -99,10 +99,13 @@ class Pipeline:
             self.renderer.reset()
         self.resets += 1
 
-    def warm_up(self, dt: float = 1.0 / 30.0) -> float:
+    def warm_up(self, dt: float | None = None) -> float:
         """Compile every kernel a frame uses (steps past a magnetization re-solve, the solve and
-        refresh paths, a render), then reset. Returns the seconds it took."""
+        refresh paths, a render), then reset. ``dt``: the steps' and the render's time (None: one
+        frame of render.fps). Returns the seconds it took."""
         t0 = time.perf_counter()
+        if dt is None:
+            dt = 1.0 / float(self.render_cfg.fps)
         m = self.sim.scene.magnetization
         for _ in range(max(2, int(m.every) + 1) if self.sim.magnetics is not None else 2):
             self.sim.step(max_dt=dt)

@@ -23,7 +23,7 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
-from ..scene import PresetError, load_preset
+from ..scene import PresetError, load_preset, section_defaults
 from .cache import _atomic_write
 
 _TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)(?:\[(\d+)\])?")
@@ -162,7 +162,7 @@ def run_job(job: dict) -> dict:
     if job["frames"] is not None:
         frames = job["frames"]
     else:
-        seconds = job["seconds"] if job["seconds"] is not None else (scene.output.seconds if scene.output else 10.0)
+        seconds = job["seconds"] if job["seconds"] is not None else (scene.output or section_defaults("output")).seconds
         frames = max(1, int(round(seconds * fps)))
     w, h = job["size"] or (None, None)
     health = HealthMonitor(scene)

@@ -266,8 +266,12 @@ def load_preset(source: str | os.PathLike | Mapping[str, Any]) -> Frozen:
 
 
 def section_defaults(name: str) -> Frozen:
-    """The defaults of an optional top-level section (e.g. 'render') as a record."""
-    return _section({}, SCHEMA.keys[name], name, "<defaults>", None)
+    """The schema's defaults of a section as a record: a top-level one ('render') or a nested one
+    ('inputs.osc'). The one place code outside the schema takes a preset value it was not given."""
+    sec = SCHEMA
+    for part in name.split("."):
+        sec = sec.keys[part]
+    return _section({}, sec, name, "<defaults>", None)
 
 
 def with_changes(record: Frozen, **changes) -> Frozen:

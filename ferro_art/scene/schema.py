@@ -162,7 +162,6 @@ SCHEMA = Section(
                 "min_iterations": Key("int", 2, "dfsph: least pressure iterations", lo=1, hi=1000),
                 "max_iterations": Key("int", 100, "dfsph: most pressure iterations per step", lo=1, hi=10_000),
                 "stiffness": Key("float", 50.0, "wcsph: speed of sound = stiffness * sqrt(g * fluid height)", lo=1.0, hi=1e5),
-                "substeps_max": Key("int", 200, "most steps per output frame", lo=1, hi=100_000),
             },
             "Time integration and pressure.",
         ),

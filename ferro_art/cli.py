@@ -282,7 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"ferro-art {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
-    s = sub.add_parser("simulate", help="simulate a preset and write particle frames (no renderer)")
+    s = sub.add_parser("simulate", help="simulate a preset and write particle frames (no images; --cache: a frame cache)")
     s.add_argument("preset", help="preset TOML file")
     s.add_argument("--seconds", type=float, default=None, help="simulated seconds (default: output.seconds)")
     s.add_argument("--fps", type=float, default=None, help="frames per simulated second (default: render.fps)")

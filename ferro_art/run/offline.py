@@ -1,4 +1,5 @@
-"""Offline commands: render a preset to a video, simulate it to particle frames (no renderer).
+"""Offline commands: render a preset to a video (its Pipeline's renderer draws every frame), and
+simulate it to particle frames (a Pipeline without a renderer).
 
 Both schedule the frames of the one frame driver (run/frames.FrameDriver) and write them; the
 driver watches the run with a health monitor (engine/health.py): a broken bound is printed once,

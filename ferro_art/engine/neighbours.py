@@ -19,7 +19,9 @@ the health monitor warns with the value that would have held them (engine/health
 import numpy as np
 import taichi as ti
 
-MAX_NEIGHBOURS = 80  # the default of particles.max_neighbours (scene/schema.py)
+from ..scene import key_default
+
+MAX_NEIGHBOURS = key_default("particles.max_neighbours")  # a grid built without the scene's value
 
 
 @ti.data_oriented

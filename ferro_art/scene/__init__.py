@@ -3,6 +3,7 @@ from .load import (
     Frozen,
     PresetError,
     count_fluid_particles,
+    key_default,
     lattice_counts,
     load_preset,
     replace,
@@ -11,4 +12,4 @@ from .load import (
 )
 
 __all__ = ["Frozen", "PresetError", "load_preset", "replace", "count_fluid_particles", "lattice_counts",
-           "section_defaults", "with_changes"]
+           "section_defaults", "key_default", "with_changes"]

@@ -274,6 +274,19 @@ def section_defaults(name: str) -> Frozen:
     return _section({}, sec, name, "<defaults>", None)
 
 
+def key_default(path: str):
+    """The schema's default of one key, e.g. 'particles.max_neighbours' (a section with required
+    keys has no section_defaults; its optional keys still have a default)."""
+    *sections, name = path.split(".")
+    sec = SCHEMA
+    for part in sections:
+        sec = sec.keys[part]
+    default = sec.keys[name].default
+    if default is REQUIRED:
+        raise KeyError(f"{path} is required: it has no default")
+    return default
+
+
 def with_changes(record: Frozen, **changes) -> Frozen:
     """A copy of one record with some values replaced (callers validate what they pass)."""
     d = dict(record._d)

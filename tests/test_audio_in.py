@@ -1,6 +1,5 @@
 """Live sound input (ferro_art/io/audio_in.py): the offline features computed incrementally, from
 blocks, pipes (ffmpeg at real-time pace), a faked and a real PortAudio device, and the live CLI."""
-import inspect
 import json
 import math
 import os
@@ -433,17 +432,6 @@ def test_live_flags_parse():
     assert p.parse_args(["live", "x.toml", "--audio-in", "3"]).audio_in == "3"
 
 
-def live_supports_audio_in() -> bool:
-    """True once ferro_art/run/live.py's LiveLoop takes the audio_in parameter."""
-    try:
-        from ferro_art.run.live import LiveLoop
-    except Exception:  # noqa: BLE001
-        return False
-    return "audio_in" in inspect.signature(LiveLoop.__init__).parameters
-
-
-@pytest.mark.skipif(not live_supports_audio_in(),
-                    reason="ferro_art.run.live.LiveLoop has no audio_in parameter yet (--audio-in not wired)")
 def test_live_process_follows_piped_beats(tmp_path):
     """End to end: `ferro-art live ... --audio-in -` with ffmpeg's real-time PCM on stdin; the
     stats file's magnets[0].strength (and its audio_in block) follows the beats."""

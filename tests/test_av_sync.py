@@ -110,10 +110,10 @@ def test_mp4_video_starts_at_zero_with_the_audio_and_both_end_together(tmp_path,
           f"dur {ad:.4f} s")
     assert vn == n and imageio_ffmpeg.count_frames_and_secs(str(p))[0] == n
     assert abs(vs) <= 1e-3  # frame 0 at time 0: no B-frame delay, no shift
-    assert abs(as_ - vs) <= 0.5 / fps
     assert vd == pytest.approx(n / fps, abs=1e-3)
-    assert abs(ad - vd) <= 1.0 / fps
-    # measured (ffmpeg 9.0): exact, both streams 0.000 .. 4.000 s
+    # the audio starts and ends with the video within 1 ms (measured, ffmpeg 9.0: exact, both
+    # streams 0.000 .. 4.000 s): the sink counts the AAC priming (1024 samples, 23 ms at 44.1 kHz)
+    # into the track's length (audio_filter); a frame's worth of slack (33-100 ms) would hide it
     assert abs(as_ - vs) < 1e-3 and abs(ad - vd) < 1e-3
     info = mp4_timing(p)
     assert all(not tr["edit"] for tr in info.values())  # nothing hidden in an edit list
@@ -168,7 +168,8 @@ def test_first_decoded_frame_is_the_first_frame_written(tmp_path, ext):
     frames = [np.frombuffer(f, np.uint8).reshape(meta["size"][1], meta["size"][0], 3) for f in gen]
     levels = [int(round(float(f.mean()))) for f in frames]
     assert len(frames) == n
-    assert abs(levels[0] - grey(0)) <= 4, levels  # frame 0 (bright) comes first, nothing before it
+    # frame i shows grey(i): frame 0 (bright) comes first, nothing before it, none dropped or doubled
+    # (4 grey levels: H.264's rounding of a flat frame)
     assert all(abs(lv - grey(i)) <= 4 for i, lv in enumerate(levels)), levels
     if ext == "mp4":
         assert abs(stream_timing(p)["video"][0]) <= 1e-3  # ... and is presented at time 0

@@ -4,9 +4,10 @@ A real `ferro-art live` process plays a show of two presets (another shape each)
 folder, streams raw RGB frames to its stdout (read here, as an independent receiver would), and
 takes /ferro/reset and /ferro/preset from a real OSC client and reloads from file edits.
 What must hold: every request is applied, no reset, switch or same-shape reload builds anything
-(the builds counter stays at the two pipelines prepared at start), and frames keep coming (no
-stall of a build: a gap of several seconds, ~2-20 s here). The frame-rate bound itself (80 % in
-every 3 s window) is a measurement on a quiet machine: benchmarks/bench_live.py.
+(the builds counter stays at the two pipelines prepared at start), and the stream keeps the show's
+rate with no gap past the outputs' repeat (io/outputs.py: the last frame again on their own clock),
+through the resets and switches and through the build of a new shape alike. The simulation's own
+frame rate (80 % in every 3 s window) is a measurement on a quiet machine: benchmarks/bench_live.py.
 """
 import json
 import re
@@ -24,6 +25,14 @@ from pythonosc.udp_client import SimpleUDPClient
 
 ROOT = Path(__file__).resolve().parents[1]
 W, H = 160, 96
+FPS = 15.0  # presets/live.toml render.fps
+# A receiver's longest wait for a frame: the outputs repeat the last one 1.25 periods after it
+# (LiveSink.REPEAT_GRACE), plus 250 ms for the scheduling of a loaded 2-core machine. Measured at a
+# load of 6 on 2 cores: 137 ms (resets, switches) and 117 ms (a 37 s build), 54 ms past the repeat.
+GAP_BOUND = 1.25 / FPS + 0.25
+# Frames a receiver counts, as a share of the show's rate: the repeats fill what the show does not
+# send (measured 1.00-1.02); a repeat clock 10 % slow, or frames lost, fall below it.
+RATE_SHARE = 0.9
 
 
 def free_port(kind):
@@ -117,10 +126,6 @@ def test_show_resets_switches_and_reloads_without_a_build(tmp_path):
         ev = st["events"]
         assert ev["switches"] == 4 and ev["reloads"] == 2 and 1 <= ev["resets"] <= 20
         assert ev["builds"] == 2, "a reset, switch or same-shape reload built a new pipeline"
-        frames = [s for s in stamps if s >= t_stress]
-        gaps = [b - a for a, b in zip(frames, frames[1:])]
-        # a build stalls 10-20 s here; a reset or switch costs ms (4 s leaves room for a loaded CI machine)
-        assert len(frames) > 20 and max(gaps) < 4.0, f"a stall of {max(gaps):.2f} s"
         # a reload with more fluid, within the capacity: the same fields, no build
         time.sleep(1.1)
         (tmp_path / "a.toml").write_text(re.sub(r"^max = \[0.04, 0.04, 0.008\]", "max = [0.04, 0.04, 0.012]",
@@ -131,9 +136,12 @@ def test_show_resets_switches_and_reloads_without_a_build(tmp_path):
         time.sleep(1.1)
         (tmp_path / "a.toml").write_text(re.sub(r"^max = \[0.04, 0.04, 0.008\]", "max = [0.04, 0.04, 0.024]",
                                                  base, count=1, flags=re.M))
+        t_req = time.monotonic()
         wait(lambda: stats()["events"]["builds"] == 3, 120, "the new shape's build")
+        t_built = time.monotonic()
         n = len(stamps)
         wait(lambda: len(stamps) > n + 5, 60, "frames after the build")
+        t_end = time.monotonic()
     finally:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -143,6 +151,18 @@ def test_show_resets_switches_and_reloads_without_a_build(tmp_path):
     log = b"".join(err).decode()
     assert proc.returncode == 0, log[-2000:]
     assert "Traceback" not in log, log[-3000:]
+    # the build is real: it would have silenced a stream that waits on it for many times the bound
+    # (measured 37 s here)
+    assert t_built - t_req > 4 * GAP_BOUND, t_built - t_req
+    seen = []
+    for what, t0, t1 in (("resets, switches, reloads", t_stress, t_req), ("a new shape's build", t_req, t_end)):
+        frames = [s for s in stamps if t0 <= s <= t1]
+        gap = max((b - a for a, b in zip(frames, frames[1:])), default=t1 - t0)
+        seen.append((what, len(frames), t1 - t0, gap))
+        print(f"{what}: {len(frames)} frames in {t1 - t0:.2f} s, longest gap {gap * 1e3:.0f} ms")
+    for what, n, span, gap in seen:
+        assert n >= RATE_SHARE * FPS * span, f"{what}: {n} frames in {span:.1f} s, {n / span:.1f} fps"
+        assert gap < GAP_BOUND, f"{what}: a gap of {gap * 1e3:.0f} ms (bound {GAP_BOUND * 1e3:.0f} ms)"
 
 
 def test_switching_between_audio_and_silent_presets_decodes_once(tmp_path):

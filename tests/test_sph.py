@@ -98,17 +98,17 @@ def test_dam_break_contained_finite_and_no_energy_gain(pressure):
     sim = Simulation(dam_break(pressure), arch="cpu")
     pe0 = sim.potential_energy()
     size = np.asarray(sim.scene.container.size)
-    worst = -np.inf
+    worst = -np.inf  # the most kinetic energy above the potential energy released, over the frames
     for _ in range(12):
         sim.advance(1.0 / 30)
         x, v = sim.positions(), sim.velocities()
         assert np.isfinite(x).all() and np.isfinite(v).all()
         assert (x >= 0).all() and (x <= size).all(), "a particle left the container"
-        released = pe0 - sim.potential_energy()
-        # KE can never exceed the potential energy released (viscosity only removes energy);
-        # 1e-3 pe0 absorbs the settling of the initial lattice (its own small energy release)
-        worst = max(worst, sim.kinetic_energy() - released)
-        assert sim.kinetic_energy() <= released + 1e-3 * pe0
+        worst = max(worst, sim.kinetic_energy() - (pe0 - sim.potential_energy()))
+    # KE can never exceed the potential energy released (viscosity and the pressure solve only
+    # remove energy); 1e-3 pe0 absorbs the settling of the initial lattice (its own small release)
+    print(f"{pressure}: worst KE - PE released = {worst / pe0:.2e} pe0")
+    assert worst <= 1e-3 * pe0, f"energy from nowhere: KE exceeded the PE released by {worst / pe0:.2e} pe0"
     assert sim.positions()[:, 0].max() > 0.05, "the column did not collapse"
     # the walls hold by pressure: the clamp behind them catches at most 1 % in any step (DFSPH,
     # measured 0.2 %); WCSPH takes the plain wall image (walls.py) and its impact on the far wall
@@ -136,13 +136,17 @@ def test_nan_stops_with_a_message():
         sim.step()
 
 
-def test_read_outs_have_documented_shapes():
+def test_read_outs_have_documented_shapes_and_units():
     sim = Simulation(dam_break("dfsph"), arch="cpu")
-    sim.step()
+    dt = sim.step()
     n = sim.n
     assert sim.positions().shape == (n, 3) and sim.velocities().shape == (n, 3) and sim.densities().shape == (n,)
-    assert sim.time > 0 and sim.magnetic_field() is None
-    assert isinstance(ferro_art.Simulation, type)
+    # densities in kg/m^3 (the engine keeps rho / rho0): the block's bulk is at rest density after a
+    # step (the median: a fifth of the block is free surface, short of neighbours; 5 % for the jitter)
+    assert np.median(sim.densities()) == pytest.approx(sim.scene.material.rest_density, rel=0.05)
+    assert 0 < dt <= sim.scene.solver.max_dt and sim.time == pytest.approx(dt, rel=1e-12)  # time is the steps'
+    assert sim.magnetic_field() is None  # no magnets: no field, not zeros
+    assert ferro_art.Simulation is Simulation  # the package's public face is the engine's class
 
 
 def _sliver_burst(monkeypatch=None):

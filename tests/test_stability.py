@@ -106,8 +106,10 @@ def test_stress_case_stays_within_its_bounds(case):
     # and within the report's / health monitor's bounds (looser: for any scene)
     assert r.max_speed <= r.speed_bound and r.max_ke <= r.energy_bound
     assert r.max_compression <= stability.COMPRESSION_BOUND
-    eps = 1e-9 * r.dt_max  # the mean of equal dts may round below their value
-    assert 0 < r.dt_min <= r.dt_mean + eps and r.dt_mean <= r.dt_max + eps and r.dt_max <= r.requested_max_dt
+    # the clock: the simulated time is the steps' dts summed, from 0 (cases of one shape share a
+    # Simulation, reset in place: a reset must restart it), each dt within the case's max_dt.
+    # 1e-12: both sums are float64 in one order (60 terms of <= 2e-3 s: rounding ~1e-17 s)
+    assert r.sim_time == pytest.approx(sum(r.dt_trace), rel=1e-12, abs=0) and r.dt_max <= r.requested_max_dt
 
 
 def test_a_case_that_blows_up_fails():
@@ -154,10 +156,10 @@ def test_too_large_max_dt_is_reduced_by_the_adaptive_step():
     assert r.requested_max_dt == pytest.approx(0.2)
     assert "max_dt" not in r.dt_limits  # some physical limit set every step
     # every particle feels at least ~g, so the acceleration limit 0.25 sqrt(h / g) bounds dt
-    # (5 % slack: surface particles whose other forces partly cancel gravity)
+    # (5 % slack: surface particles whose other forces partly cancel gravity): 5.3 ms, under 3 % of
+    # the 0.2 s asked for
     h = 2 * 0.002
     assert r.dt_max <= 0.25 * math.sqrt(h / 9.81) * 1.05
-    assert r.dt_max < 0.05 * r.requested_max_dt
 
 
 def test_refused_case_names_the_key():

@@ -88,6 +88,25 @@ def test_defaults_and_frozen():
         s.solver.cfl = 1.0
 
 
+def test_commands_take_what_a_preset_leaves_out_from_the_schema():
+    """One home for every default (issue 23.4): simulate and render without --fps/--seconds, and a
+    preset without [render]/[output], run the schema's fps and seconds (simulate ran 2 s, render 10 s)."""
+    import argparse
+
+    from ferro_art.cli import _clip, _rate_and_length
+    from ferro_art.scene.schema import SCHEMA
+
+    fps = SCHEMA.keys["render"].keys["fps"].default
+    seconds = SCHEMA.keys["output"].keys["seconds"].default
+    flags = argparse.Namespace(fps=None, seconds=None, frames=None, out=None, preset="p.toml")
+    assert _rate_and_length(flags, load_preset(BASE)) == (fps, seconds)
+    assert _clip(flags, load_preset(BASE))[:2] == (fps, round(seconds * fps))
+    given = load_preset(dict(BASE, render={"fps": 12.0}, output={"seconds": 3.0}))
+    assert _rate_and_length(flags, given) == (12.0, 3.0)
+    with pytest.raises(PresetError, match="unknown key 'substeps_max'"):  # never read: gone from the schema
+        load_preset(dict(BASE, solver={"substeps_max": 200}))
+
+
 def test_shipped_presets_load():
     for p in (ROOT / "presets").glob("*.toml"):
         load_preset(p)

@@ -330,6 +330,60 @@ def test_lattice_flows_with_a_moving_magnet(scene):
     assert 0.5 * step < np.median(shifts) < 2.0 * step
 
 
+def test_frame_record_packs_every_member_exactly(scene):
+    # issue 21: the frame record goes to the march as one flat float32 array (params.pack), not
+    # a struct argument; every member arrives as float32 rounds it (integers exactly)
+    from ferro_art.render import params
+
+    r, P = scene
+    r.reset_spikes()
+    r.render_numpy(P, uniform_field(len(P), 1.5))
+    prm = r._params()
+    assert set(prm) == {name for name, _, _ in params.LAYOUT}
+    r.marcher.set_params(prm)
+    for name, n, integer in params.LAYOUT:
+        got = np.asarray(getattr(r.marcher.prm, name).to_numpy())
+        want = np.asarray(prm[name], np.int32 if integer else np.float32)
+        assert np.array_equal(got, want), name
+
+
+def test_camera_change_remakes_the_per_camera_caches(scene):
+    # the march keeps what depends on the camera only (each pixel centre's view of the box, its
+    # glass and the glass-edge mask) and remakes it when the camera or the light changes: after
+    # aiming elsewhere, the frame equals one drawn with the caches made anew
+    r, P = scene
+    H = uniform_field(len(P), 1.5)
+    target = r.camera_target()
+    try:
+        r.reset_spikes()
+        a = r.render_numpy(P, H)
+        r.aim(target + np.array([0.004, -0.003, 0.001]))
+        b = r.render_numpy(P, H)
+        r.marcher._edge_view = None  # force the caches to be made again
+        c = r.render_numpy(P, H)
+        assert np.array_equal(b, c)
+        assert np.mean(np.abs(a.astype(float) - b)) > 1.0  # the camera did move
+    finally:
+        r.aim(target)
+
+
+def test_swapped_config_reaches_the_frame_record(scene):
+    # the accuracy and budget studies swap ``renderer.cfg`` for one with another march step: the
+    # cached camera/look members must follow it (a stale cache once gave every march step the
+    # same image, and the study an error of 0)
+    import types
+
+    r, P = scene
+    base = r.cfg
+    try:
+        r.render_numpy(P, uniform_field(len(P), 1.5))
+        step0 = r._params()["step"]
+        r.cfg = types.SimpleNamespace(**{**vars(base), "march_step": 2.0 * float(base.march_step)})
+        assert math.isclose(r._params()["step"], 2.0 * step0, rel_tol=1e-9)
+    finally:
+        r.cfg = base
+
+
 def test_a_new_renderer_of_a_known_shape_takes_a_gone_ones_fields(scene):
     # the core pool (engine/pool.py): a Renderer built after one of the same shape is gone draws in
     # its fields (no kernel compiled again) and gives the frames of a Renderer on fields of its own

@@ -28,15 +28,24 @@ A/B (98 against 141 ms; unloaded bench median 107 ms), after 2.0-2.6x from the s
 before that; against a 6x finer march step 674 of 230,400 pixels differ by more than 8 levels
 (624 then, 905 before the shortcuts).
 
+The live frame (issue 21: presets/live.toml at 320 x 180, grid 64, AA off; benchmarks/bench_render.py
+--live --baseline c6e6c31, both renderers in one process, frames interleaved, 2-core CPU at load
+1-2.5): 0.63-0.69 of the earlier frame's time (e.g. 18.6 against 27.6 ms, minimum of 40; 14.3 ms
+in a quiet moment), the picture the same (1 pixel of 57,600 one level off). The march's share:
+the last pass tones into the returned array; what depends on the camera only (each pixel
+centre's view of the box and its glass, the glass-edge mask) is cached until the camera or the
+light changes; rays skip the empty top of the box (they start where they come down to the
+highest occupied block), which was most of the block steps. The rest: fewer kernel launches.
+
 Every frame's parameters are one typed record (``params.FrameParams``).
 """
 import numpy as np
 import taichi as ti
 
-from . import studio
+from . import params, studio
 from .params import FrameParams
 from .spike_field import SpikeField
-from .surface import BLOCK, ISO
+from .surface import BLOCK, ISO, on_host
 
 SIMILAR = 0.01  # display-luma spread of the traced neighbours below which a pixel is interpolated
 DEPTH_SIMILAR = 0.01  # relative spread of their fluid distances, likewise
@@ -49,6 +58,7 @@ class RayMarcher:
     def __init__(self, surface, spike_grid, width: int, height: int):
         self.surf = surface
         self.sg = spike_grid
+        self.serial = on_host()
         self.width, self.height = int(width), int(height)
         self.prm = FrameParams.field(shape=())
         self.spikes = SpikeField(spike_grid, self.prm)
@@ -62,6 +72,15 @@ class RayMarcher:
         self.tone_lut = ti.field(ti.f32, shape=studio.TONE_LUT + 1)  # studio.tone_table
         self.tone_lut.from_numpy(studio.tone_table())
         self.n_traced = ti.field(ti.i32, shape=())  # pixels the sparse pass traced, not interpolated
+        self.edge_mask = ti.field(ti.i32, shape=(self.height, self.width))  # near_glass_edge per pixel
+        self.occ_top = ti.field(ti.i32, shape=())  # the highest layer of occupied blocks (-1: none)
+        # view() of each pixel centre's ray (colour without fluid, box span, front glass, flags)
+        self.vc_c = ti.Vector.field(3, ti.f32, shape=(self.height, self.width))
+        self.vc_t = ti.Vector.field(2, ti.f32, shape=(self.height, self.width))
+        self.vc_g = ti.Vector.field(4, ti.f32, shape=(self.height, self.width))
+        self.vc_f = ti.field(ti.i32, shape=(self.height, self.width))
+        self._edge_view = None  # the camera and light members of the record the caches were made for
+        self._no_dest = np.zeros((1, 1, 3), np.uint8)  # dest of the passes that do not tone
 
     # ------------------------------------------------------------------ sampling
     @ti.func
@@ -99,7 +118,8 @@ class RayMarcher:
     @ti.func
     def march(self, o, d, t0, t1, late):
         """First t in [t0, t1] with F >= 0 (-1 if none; late == 1, a start inside the box: -2
-        where the first sample is already inside the fluid, so the caller starts again).
+        where the first sample is already inside the fluid, so the caller starts again; late == 2:
+        a start inside the box after known-empty space, t0 counts as a sample outside).
 
         Blocks are walked with a 3-D DDA (Amanatides & Woo): empty ones cost a compare and an
         add. In occupied blocks the step is bounded by the fluid fraction's Lipschitz bound
@@ -127,7 +147,7 @@ class RayMarcher:
                 tdel[a] = -bsz[a] / d[a]
         t = t0
         t_prev = t0
-        first = 1
+        first = 0 if late == 2 else 1  # late 2: the ray comes from known-empty space
         mode = 0  # 0: search, 1: bisection between ta (outside) and tb (inside)
         ta = 0.0
         tb = 0.0
@@ -240,20 +260,31 @@ class RayMarcher:
         return (-g).normalized(1e-12)
 
     @ti.func
-    def glass(self, c, p, d, nrm, dist):
-        # faint Fresnel reflection on a side wall plus a bright line along the box edges
+    def glass_terms(self, p, d, nrm, dist):
+        # faint Fresnel reflection on a side wall plus a bright line along the box edges:
+        # (1 - fr, fr times what it reflects, 1 near an edge), applied by glass_apply
         cosv = ti.abs(d.dot(nrm))
         fr = studio.fresnel_ti(cosv, studio.GLASS_F0)
         refl = d - 2.0 * d.dot(nrm) * nrm
-        c = c * (1.0 - fr) + fr * studio.environment(refl, self.prm[None].key)
+        gv = fr * studio.environment(refl, self.prm[None].key)
         w = self.prm[None].edge * dist
         near = 0
         for a in ti.static(range(3)):
             if ti.min(ti.abs(p[a]), ti.abs(p[a] - self.size_v[a])) < w:
                 near += 1
-        if near >= 2:
+        return 1.0 - fr, gv, 1 if near >= 2 else 0
+
+    @ti.func
+    def glass_apply(self, c, gw, gv, near):
+        c = c * gw + gv
+        if near == 1:
             c = c * 0.55 + ti.Vector([0.95, 0.96, 1.0]) * 0.45
         return c
+
+    @ti.func
+    def glass(self, c, p, d, nrm, dist):
+        gw, gv, near = self.glass_terms(p, d, nrm, dist)
+        return self.glass_apply(c, gw, gv, near)
 
     @ti.func
     def face_normal(self, p):
@@ -272,25 +303,92 @@ class RayMarcher:
         return n, dmin
 
     @ti.func
-    def trace(self, o, d, t_from):
-        """(colour, distance to the fluid or -1); the march starts at t_from where that is inside
-        the box (a bound from neighbouring rays; started again at the box if it lands inside)."""
-        key = self.prm[None].key
+    def view(self, o, d):
+        """What a ray sees whatever the fluid does: (its colour where it meets no fluid, t0, t1
+        and 1 if it crosses the box, then the front glass: 1 if there, 1 - fr, fr env, 1 near an
+        edge). A function of the camera only: cached per pixel centre (_view_cache)."""
         zero = ti.Vector([0.0, 0.0, 0.0])
         c = studio.backdrop(d)
         if d[2] < 0.0:
             tf = -o[2] / d[2]
             c = studio.stage_floor(o + tf * d, self.size_v)
         t0, t1 = self.box_hit(o, d, zero, self.size_v)
-        hit = -1.0
+        inbox = 0
+        front = 0
+        gw = 1.0
+        gv = zero
+        near = 0
         if t1 > ti.max(t0, 0.0):
+            inbox = 1
             t0 = ti.max(t0, 0.0)
-            ts = ti.max(t0, ti.min(t_from, t1))
-            for _ in range(2):  # a loop, not a second call: march() is inlined once
-                hit = self.march(o, d, ts, t1, 1 if ts > t0 else 0)
-                if hit > -1.5:
-                    break
-                ts = t0
+            # no fluid: floor inside the box (already in c unless looking through the back wall)
+            pe = o + t1 * d
+            if pe[2] > 1e-6 * self.size_v[2] and t1 > 0.0:
+                nb, dwb = self.face_normal(pe)
+                if dwb < 1e-6 * self.size_v.max() + 1e-9:
+                    c = self.glass(c, pe, d, nb, t1)
+            pf = o + t0 * d
+            nf0, dw0 = self.face_normal(pf)
+            if dw0 < 1e-6 * self.size_v.max() + 1e-9 and pf[2] > 0.0:
+                front = 1
+                gw, gv, near = self.glass_terms(pf, d, nf0, t0)
+                c = self.glass_apply(c, gw, gv, near)
+        return c, t0, t1, inbox, front, gw, gv, near
+
+    @ti.func
+    def trace(self, o, d, t_from, y, x, cached):
+        """(colour, distance to the fluid or -1); the march starts at t_from where that is inside
+        the box (a bound from neighbouring rays; started again at the box if it lands inside).
+        cached == 1: the ray is pixel (y, x)'s centre ray, whose view() is in the cache."""
+        key = self.prm[None].key
+        c = ti.Vector([0.0, 0.0, 0.0])
+        gv = ti.Vector([0.0, 0.0, 0.0])
+        t0 = 0.0
+        t1 = 0.0
+        inbox = 0
+        front = 0
+        gw = 1.0
+        near = 0
+        if cached == 1:
+            c = self.vc_c[y, x]
+            tt = self.vc_t[y, x]
+            t0 = tt[0]
+            t1 = tt[1]
+            g = self.vc_g[y, x]
+            gw = g[0]
+            gv = ti.Vector([g[1], g[2], g[3]])
+            fl = self.vc_f[y, x]
+            inbox = fl & 1
+            front = (fl >> 1) & 1
+            near = (fl >> 2) & 1
+        else:
+            c, t0, t1, inbox, front, gw, gv, near = self.view(o, d)
+        hit = -1.0
+        if inbox == 1:
+            # nothing lies above the highest occupied block (the march samples occupied blocks
+            # only): a ray that enters the box above it starts where it comes down to it, after
+            # known-empty space (late 2), or is not marched at all; most of a frame's block steps
+            # were the walk down through the empty top of the box (issue 21)
+            t_in = t0
+            ztop = (self.occ_top[None] + 1) * self.surf.dx_v[2] * BLOCK
+            march_it = 1
+            if o[2] + t0 * d[2] > ztop:
+                if d[2] < 0.0:
+                    t_in = ti.max(t0, (ztop - o[2]) / d[2])
+                else:
+                    march_it = 0
+            if t_in >= t1:
+                march_it = 0
+            if march_it == 1:
+                below = 2 if t_in > t0 else 0
+                ts = ti.max(t_in, ti.min(t_from, t1))
+                late = 1 if ts > t_in else below
+                for _ in range(2):  # a loop, not a second call: march() is inlined once
+                    hit = self.march(o, d, ts, t1, late)
+                    if hit > -1.5:
+                        break
+                    ts = t_in
+                    late = below
             if hit >= 0.0:
                 p = o + hit * d
                 n = self.normal_at(p, 0.5 * self.surf.dx_v.min())
@@ -302,17 +400,8 @@ class RayMarcher:
                 # (faded in with the height so the edge of the spiked region leaves no seam)
                 valley = 0.45 * (1.0 - ti.sqrt(S)) * ti.min(amp * self.prm[None].k * 0.125, 1.0)
                 c = studio.black_dielectric(d, n, key, valley)
-            else:
-                # no fluid: floor inside the box (already in c unless looking through the back wall)
-                pe = o + t1 * d
-                if pe[2] > 1e-6 * self.size_v[2] and t1 > 0.0:
-                    nb, dwb = self.face_normal(pe)
-                    if dwb < 1e-6 * self.size_v.max() + 1e-9:
-                        c = self.glass(c, pe, d, nb, t1)
-            pf = o + t0 * d
-            nf0, dw0 = self.face_normal(pf)
-            if dw0 < 1e-6 * self.size_v.max() + 1e-9 and pf[2] > 0.0:
-                c = self.glass(c, pf, d, nf0, t0)
+                if front == 1:
+                    c = self.glass_apply(c, gw, gv, near)
         return c, hit
 
     @ti.func
@@ -343,9 +432,9 @@ class RayMarcher:
         return near
 
     @ti.func
-    def shade_pixel(self, x, y, ox, oy, t_from):
+    def shade_pixel(self, x, y, ox, oy, t_from, cached):
         o, d = self.camera_ray(x + 0.5 + ox, y + 0.5 + oy)
-        return self.trace(o, d, t_from)
+        return self.trace(o, d, t_from, y, x, cached)
 
     @ti.func
     def display_luma(self, c):
@@ -361,13 +450,23 @@ class RayMarcher:
         return self.tone_lut[i] * (1.0 - w) + self.tone_lut[i + 1] * w
 
     @ti.kernel
-    def _shade(self, mode: ti.i32, similar: ti.f32, depth_similar: ti.f32):
+    def _shade(self, mode: ti.i32, similar: ti.f32, depth_similar: ti.f32, tone: ti.i32,
+               dest: ti.types.ndarray(dtype=ti.u8, ndim=3)):
         # mode 0: the pixel centres (all of them; sparse, similar >= 0: the even-even ones only);
         # 1: flagged pixels get AA_SAMPLES more on a rotated grid, averaged with the centre;
         # 2 (sparse): every other pixel is the mean of its traced neighbours (the two along the
         # row or column, or the four diagonal ones) where those agree: all hit the fluid or all
         # miss it, distances within depth_similar, display luma within similar, no glass edge
-        # near; elsewhere it is traced. One kernel so trace() is compiled once.
+        # near; elsewhere it is traced. One kernel so trace() is compiled once. tone = 1: this is
+        # the frame's last pass, and each pixel, final at the end of its iteration, is toned into
+        # dest (the tone-map pass and the read-back of `out` folded in; _tonemap is the twin).
+        # the highest occupied layer, as of this pass (a 4k-block scan; serial on the CPU)
+        self.occ_top[None] = -1
+        ti.loop_config(serialize=self.serial)
+        for i in range(self.surf.block_shape[0]):
+            for j, k in ti.ndrange(self.surf.block_shape[1], self.surf.block_shape[2]):
+                if self.surf.occ[i, j, k] == 1:
+                    ti.atomic_max(self.occ_top[None], k)
         for y, x in self.img:
             even = x % 2 == 0 and y % 2 == 0
             nq = 0
@@ -416,8 +515,7 @@ class RayMarcher:
                     elif lo_t >= 0.0 and hi_t - lo_t > depth_similar * lo_t:
                         ok = 0
                 if ok == 1:
-                    o, d = self.camera_ray(x + 0.5, y + 0.5)
-                    ok = 1 - self.near_glass_edge(o, d)
+                    ok = 1 - self.edge_mask[y, x]  # near_glass_edge, per camera (_view_cache)
                 if ok == 1:
                     c = acc / nn
                     self.img[y, x] = c
@@ -455,7 +553,7 @@ class RayMarcher:
                     # 2 samples: the diagonal pair (+-1/4, -+1/4)... of the 4-sample rotated grid
                     ox = 0.375 if q == 0 else (-0.375 if q == 1 else (-0.125 if q == 2 else 0.125))
                     oy = 0.125 if q == 0 else (-0.125 if q == 1 else (0.375 if q == 2 else -0.375))
-                cq, tq = self.shade_pixel(x, y, ox, oy, t_from)
+                cq, tq = self.shade_pixel(x, y, ox, oy, t_from, 0 if mode == 1 else 1)
                 c += cq
                 t = tq
             if nq > 0:
@@ -465,6 +563,28 @@ class RayMarcher:
                     self.img[y, x] = c
                     self.depth[y, x] = t
                     self.luma[y, x] = self.display_luma(c)
+            if tone == 1:
+                self._tone_pixel(y, x, dest)
+
+    @ti.func
+    def _tone_pixel(self, y, x, dest: ti.template()):
+        # exposure, the filmic curve per channel, sRGB (studio.filmic, studio.srgb_encode)
+        c = self.img[y, x] * self.prm[None].exposure
+        for a in ti.static(range(3)):
+            v = self.tone(c[a])
+            dest[y, x, a] = ti.cast(ti.min(v * 255.0 + 0.5, 255.0), ti.u8)
+
+    @ti.kernel
+    def _view_cache(self):
+        # what depends on the camera only, per pixel centre: near_glass_edge and view()
+        for y, x in self.edge_mask:
+            o, d = self.camera_ray(x + 0.5, y + 0.5)
+            self.edge_mask[y, x] = self.near_glass_edge(o, d)
+            c, t0, t1, inbox, front, gw, gv, near = self.view(o, d)
+            self.vc_c[y, x] = c
+            self.vc_t[y, x] = ti.Vector([t0, t1])
+            self.vc_g[y, x] = ti.Vector([gw, gv[0], gv[1], gv[2]])
+            self.vc_f[y, x] = inbox | (front << 1) | (near << 2)
 
     @ti.kernel
     def _flag(self, threshold: ti.f32, depth_jump: ti.f32):
@@ -496,10 +616,7 @@ class RayMarcher:
     def _tonemap(self):
         # exposure, the filmic curve per channel, sRGB (studio.filmic, studio.srgb_encode)
         for y, x in self.img:
-            c = self.img[y, x] * self.prm[None].exposure
-            for a in ti.static(range(3)):
-                v = self.tone(c[a])
-                self.out[y, x, a] = ti.cast(ti.min(v * 255.0 + 0.5, 255.0), ti.u8)
+            self._tone_pixel(y, x, self.out)
 
     @ti.kernel
     def _field_at(self, pts: ti.types.ndarray(dtype=ti.math.vec3, ndim=1), out: ti.types.ndarray(dtype=ti.f32, ndim=1)):
@@ -516,33 +633,49 @@ class RayMarcher:
 
     # ------------------------------------------------------------------ python API
     @ti.kernel
-    def _set_params(self, prm: FrameParams):
-        self.prm[None] = prm
+    def _set_params(self, buf: ti.types.ndarray(dtype=ti.f32, ndim=1)):
+        params.unpack(self.prm, buf)
 
     def set_params(self, prm):
-        """This frame's :data:`FrameParams` (one kernel call)."""
-        self._set_params(prm)
+        """This frame's :data:`FrameParams`: a dict of its members (plain numbers and 3-sequences)
+        or the flat array of :func:`params.pack` (one kernel call)."""
+        buf = prm if isinstance(prm, np.ndarray) else params.pack(prm)
+        self._set_params(buf)
+        # camera position, basis, tan(fov / 2), aspect, key light; the glass edges' width
+        view = np.append(buf[:params.OFFSETS["exposure"]], buf[params.OFFSETS["edge"]])
+        if self._edge_view is None or not np.array_equal(view, self._edge_view):
+            self._view_cache()
+            self._edge_view = view
 
     def render(self, aa: bool = True, aa_threshold: float = 0.25, depth_jump: float = 0.02,
-               sparse: bool = True, similar: float = SIMILAR, depth_similar: float = DEPTH_SIMILAR):
-        """Trace the frame into ``out``; returns the number of supersampled pixels.
+               sparse: bool = True, similar: float = SIMILAR, depth_similar: float = DEPTH_SIMILAR, dest=None):
+        """Trace the frame into ``dest`` (a C-contiguous (height, width, 3) uint8 numpy array) or,
+        without one, into the field ``out``; returns the number of supersampled pixels.
 
         sparse: trace the even-even pixels, then interpolate each other pixel from its traced
         neighbours where they agree (``_shade`` mode 2) and trace it where they do not: on the
         default still a third of the rays, and fewer differences from a fine-step reference
         than the full trace's own sampling noise (benchmarks/bench_render.py --still).
+        With ``dest`` the last pass tones each pixel into it (no tone-map pass, no read-back).
         """
+        if self._edge_view is None:
+            raise RuntimeError("set_params before render")
         self.n_traced[None] = 0
-        self._shade(0, similar if sparse else -1.0, depth_similar)
+        nd = self._no_dest
+        fold = dest is not None
+        last = 1 if aa else (2 if sparse else 0)  # the pass after which a pixel is final
+        self._shade(0, similar if sparse else -1.0, depth_similar, int(fold and last == 0), dest if fold and last == 0 else nd)
         if sparse:
-            self._shade(2, similar, depth_similar)
+            self._shade(2, similar, depth_similar, int(fold and last == 2), dest if fold and last == 2 else nd)
         n_aa = 0
         if aa:
             self._flag(aa_threshold, depth_jump)
             n_aa = int(self.n_aa[None])
-            if n_aa > 0:
-                self._shade(1, similar, depth_similar)
-        self._tonemap()
+            # (the AA pass runs without flagged pixels too when it tones)
+            if n_aa > 0 or fold:
+                self._shade(1, similar, depth_similar, int(fold), dest if fold else nd)
+        if not fold:
+            self._tonemap()
         return n_aa
 
     def traced_centres(self, sparse: bool = True) -> int:

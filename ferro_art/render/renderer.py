@@ -19,7 +19,6 @@ import taichi as ti
 from .. import spikes as sp
 from ..engine import pool
 from .camera import auto_camera
-from .params import FrameParams
 from .raymarch import RayMarcher
 from .spike_grid import SpikeGrid
 from .surface import SurfaceGrid
@@ -110,6 +109,7 @@ class Renderer:
         self.spikes_enabled = spike_model is not None
         self.aa = bool(aa)
         self.camera = None  # set up again on the next frame (the target may come from the positions)
+        self._view = None  # the frame record's camera and look members (_view_params)
         if self.spike_grid is not None:
             self.spike_grid.configure(spike_model or _NO_SPIKES)
             self.spike_grid.reset()
@@ -117,6 +117,7 @@ class Renderer:
     # ------------------------------------------------------------------ setup
     def _build(self, spacing):
         self.spacing = spacing
+        self._view = None
         # flatten: SPH noise on a still pool takes the wide field's level (surface.py); the heap,
         # spikes and droplets keep the fine one (still pool 0.045 -> 0.029 spacings RMS)
         # the fields live in a core that the next Renderer of this shape takes once this one is
@@ -138,39 +139,55 @@ class Renderer:
         target = np.asarray(target_guess if target is None else target, float)
         self.camera = auto_camera(self.size, target, float(self.cfg.fov), self.width, self.height,
                                   position=self.cfg.camera_position)
+        self._view = None
 
-    def _params(self):
-        cam = self.camera
-        f, r, u = cam.basis()
-        L = np.asarray(self.cfg.light_direction, float)
+    def _view_params(self):
+        """The members of the frame record that only the camera and the look set (cached until
+        configure(), the camera or the render config changes: a study may swap ``cfg`` directly)."""
+        key = (self.cfg, self.camera, self.spike_model, self.surface)  # held, compared by identity
+        if self._view is None or any(a is not b for a, b in zip(key, self._view_key)):
+            self._view_key = key
+            cam = self.camera
+            f, r, u = cam.basis()
+            L = np.asarray(self.cfg.light_direction, float)
+            m = self.spike_model or _NO_SPIKES
+            step = float(self.cfg.march_step) * float(self.surface.dx.min())
+            self._view = dict(
+                cam_pos=tuple(cam.position), cam_fw=tuple(f), cam_rt=tuple(r), cam_up=tuple(u),
+                tan_half=float(cam.tan_half()), aspect=self.width / self.height,
+                key=tuple(L / max(np.linalg.norm(L), 1e-12)), exposure=float(self.cfg.exposure),
+                step=step,
+                # safe step per unit of -F: |grad phi| <= 1/(sigma sqrt(2 pi)) (a Gaussian-blurred step;
+                # 0.8 margin for compressed regions with phi > 1); spikes steepen F by at most
+                # 1 + slope, slope = height * k * max|grad S| (the local height at each step is used,
+                # with 20 % margin for its variation)
+                lipschitz=0.8 * self.surface.sigma * math.sqrt(2.0 * math.pi),
+                edge=0.7 * 2.0 * cam.tan_half() / self.height,  # ~0.7 px half-width
+                mean_hex=sp.profile_mean("hexagonal", m.sharpness), mean_sq=sp.profile_mean("square", m.sharpness),
+                square_above=float(m.square_above), square_band=float(m.square_band),
+            )
+            self._max_slope = sp.profile_max_slope(m.sharpness)
+        return self._view
+
+    def _params(self) -> dict:
+        """This frame's :data:`params.FrameParams` members (plain numbers and 3-tuples)."""
         sg = self.spike_grid
         m = self.spike_model or _NO_SPIKES
+        prm = dict(self._view_params())
         spiking = self.spikes_enabled and sg.max_height > 0.0 and sg.origin is not None
-        step = float(self.cfg.march_step) * float(self.surface.dx.min())
         e1, e2 = sp.planform_axes(sg.mean_dir)
-        v3 = lambda a: ti.math.vec3(*(float(c) for c in a))  # noqa: E731
-        return FrameParams(
-            cam_pos=v3(cam.position), cam_fw=v3(f), cam_rt=v3(r), cam_up=v3(u),
-            tan_half=float(cam.tan_half()), aspect=self.width / self.height,
-            key=v3(L / max(np.linalg.norm(L), 1e-12)), exposure=float(self.cfg.exposure),
-            step=step,
-            # safe step per unit of -F: |grad phi| <= 1/(sigma sqrt(2 pi)) (a Gaussian-blurred step;
-            # 0.8 margin for compressed regions with phi > 1); spikes steepen F by at most
-            # 1 + slope, slope = height * k * max|grad S| (the local height at each step is used,
-            # with 20 % margin for its variation)
-            lipschitz=0.8 * self.surface.sigma * math.sqrt(2.0 * math.pi),
+        prm.update(
             # where spikes are the geometry's scale is the wavelength: 0.12 of it as the least step
             # (0.08 -> 0.12 changed 211 of 230k pixels of a close-up, at 25 % less march time)
-            step_spike=max(step, 0.12 * 2.0 * math.pi / sg.k),
-            slope=1.2 * sg.k * sp.profile_max_slope(m.sharpness),
-            edge=0.7 * 2.0 * cam.tan_half() / self.height,  # ~0.7 px half-width
+            step_spike=max(prm["step"], 0.12 * 2.0 * math.pi / sg.k),
+            slope=1.2 * sg.k * self._max_slope,
             spikes=1 if spiking else 0, k=float(sg.k),
-            origin=v3(sg.origin if sg.origin is not None else (0.0, 0.0, 0.0)),
-            ndir=v3(sg.mean_dir), e1=v3(e1), e2=v3(e2),
-            mean_hex=sp.profile_mean("hexagonal", m.sharpness), mean_sq=sp.profile_mean("square", m.sharpness),
+            origin=tuple(sg.origin) if sg.origin is not None else (0.0, 0.0, 0.0),
+            ndir=tuple(sg.mean_dir), e1=tuple(e1), e2=tuple(e2),
             trough_full=sp.TROUGH_FULL * float(sg.lambda_c),
-            pattern=self._pattern(m), square_above=float(m.square_above), square_band=float(m.square_band),
+            pattern=self._pattern(m),
         )
+        return prm
 
     def _pattern(self, m):
         # "auto" where no node reaches the square band's lower edge is hexagonal: the march then
@@ -231,12 +248,14 @@ class Renderer:
                                    down_fraction=min(1.0, 1.05 * max(means)))
         self.marcher.set_params(self._params())
         t0 = self._tick("spikes", t0)
+        # the last pass tones straight into a new array (the caller keeps it: a sink may hold the
+        # previous frame): no tone-map pass, no read-back
+        img = np.empty((self.height, self.width, 3), np.uint8)
         self.last_aa_pixels = self.marcher.render(aa=self.aa, aa_threshold=self.aa_threshold,
-                                                   depth_jump=self.aa_depth_jump, sparse=self.sparse)
+                                                   depth_jump=self.aa_depth_jump, sparse=self.sparse, dest=img)
         self.last_traced = self.marcher.traced_centres(self.sparse)
         t0 = self._tick("march", t0)
-        img = self.marcher.out.to_numpy()
-        self._tick("readback", t0)
+        self._tick("readback", t0)  # folded into the march (kept as a stage: 0)
         return img
 
     # ---- a frame from a stored state (run/cache.py) -------------------------------------------

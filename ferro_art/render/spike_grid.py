@@ -17,7 +17,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from .surface import BLOCK
+from .surface import BLOCK, on_host
 
 _FIXED = float(1 << 24)  # fixed-point scale for deposits (i64)
 _HCLAMP = 1000.0  # |H| / H_ref clamp before the fixed-point deposit (overflow guard)
@@ -57,6 +57,7 @@ class SpikeGrid:
 
     def __init__(self, surface, model):
         self.surf = surface
+        self.serial = on_host()  # the update's loops run serially on the CPU (see _update)
         self.shape = tuple(b + 1 for b in surface.block_shape)
         self.dxc = surface.dx * BLOCK
         self.wsum = ti.field(ti.i64, shape=self.shape)
@@ -108,14 +109,22 @@ class SpikeGrid:
                 self.radius[j][a] = r
         self.taps.from_numpy(taps)
 
-    @ti.kernel
+    # The update is one kernel (``_update``) of serial loops: the grid is small (17^3 nodes at
+    # render.grid 64), and on a CPU each parallel loop costs a thread-pool dispatch (~40 us on this
+    # 2-core machine) and each kernel call its Python argument handling, which together were most
+    # of the stage (19 kernels: 5.9 ms; one: see benchmarks/bench_render.py --live). Each loop
+    # computes exactly what the kernel of its name did (deposits are integer atomics: the order
+    # does not matter), so the state is bit-identical to the one of separate kernels.
+    @ti.func
     def _clear(self):
-        for I in ti.grouped(self.wsum):
+        ti.loop_config(serialize=self.serial)
+        for I in ti.grouped(ti.ndrange(self.shape[0], self.shape[1], self.shape[2])):
             self.wsum[I] = 0
             self.hsum[I] = ti.Vector([0, 0, 0], ti.i64)
 
-    @ti.kernel
-    def _deposit(self, x: ti.template(), h: ti.template(), n: ti.i32, inv_href: ti.f32):
+    @ti.func
+    def _deposit(self, x: ti.template(), h: ti.template(), n, inv_href):
+        ti.loop_config(serialize=self.serial)
         for p in range(n):
             g = x[p] / self.dxc_v
             for a in ti.static(range(3)):
@@ -146,45 +155,57 @@ class SpikeGrid:
         return J
 
     @ti.func
+    def _mirror1(self, j, m: ti.template()):
+        # _mirror along one axis (the blurs move one index; the others stay on the grid)
+        if j < 0:
+            j = -j
+        if j > m:
+            j = 2 * m - j
+        return ti.min(ti.max(j, 0), m)
+
+    @ti.func
     def _clamped(self, J):
         return self._mirror(J, self.n_v - 1)  # a coarse node
 
-    @ti.kernel
+    @ti.func
     def _to_float(self):
-        for I in ti.grouped(self.wsum):
+        ti.loop_config(serialize=self.serial)
+        for I in ti.grouped(ti.ndrange(self.shape[0], self.shape[1], self.shape[2])):
             self.wf[I] = ti.cast(self.wsum[I], ti.f32) / _FIXED
             self.hf[I] = ti.Vector([ti.cast(self.hsum[I][a], ti.f32) for a in range(3)]) / _FIXED
 
-    @ti.kernel
+    @ti.func
     def _blur_field(self, sw: ti.template(), sh: ti.template(), dw: ti.template(), dh: ti.template(),
-                    axis: ti.template(), r: ti.i32):
-        for I in ti.grouped(sw):
+                    axis: ti.template(), r):
+        ti.loop_config(serialize=self.serial)
+        for I in ti.grouped(ti.ndrange(self.shape[0], self.shape[1], self.shape[2])):
             w = 0.0
             h = ti.Vector([0.0, 0.0, 0.0])
             for t in range(-r, r + 1):
                 J = I
-                J[axis] += t
-                J = self._clamped(J)
+                J[axis] = self._mirror1(I[axis] + t, self.shape[axis] - 1)
                 c = self.taps[0, axis, MAX_TAPS + t]
                 w += c * sw[J]
                 h += c * sh[J]
             dw[I] = w
             dh[I] = h
 
-    @ti.kernel
-    def _blur_height(self, src: ti.template(), dst: ti.template(), axis: ti.template(), r: ti.i32):
-        for I in ti.grouped(src):
+    @ti.func
+    def _blur_height(self, src: ti.template(), dst: ti.template(), axis: ti.template(), r):
+        ti.loop_config(serialize=self.serial)
+        for I in ti.grouped(ti.ndrange(self.shape[0], self.shape[1], self.shape[2])):
             acc = 0.0
             for t in range(-r, r + 1):
                 J = I
-                J[axis] += t
-                acc += self.taps[1, axis, MAX_TAPS + t] * src[self._clamped(J)]
+                J[axis] = self._mirror1(I[axis] + t, self.shape[axis] - 1)
+                acc += self.taps[1, axis, MAX_TAPS + t] * src[J]
             dst[I] = acc
 
-    @ti.kernel
-    def _finalize(self, w_min: ti.f32):
+    @ti.func
+    def _finalize(self, w_min):
         # field per node; direction flipped to the outward side (see below)
-        for I in ti.grouped(self.wsum):
+        ti.loop_config(serialize=self.serial)
+        for I in ti.grouped(ti.ndrange(self.shape[0], self.shape[1], self.shape[2])):
             w = ti.cast(self.wsum[I], ti.f32) / _FIXED
             if w > w_min:
                 # the field: the Gaussian average in metres (validity from the node's own weight)
@@ -222,11 +243,12 @@ class SpikeGrid:
                 self.dir[I] = ti.Vector([0.0, 0.0, 1.0])
                 self.valid[I] = 0
 
-    @ti.kernel
+    @ti.func
     def _fill(self, src_r: ti.template(), src_d: ti.template(), src_v: ti.template(),
               dst_r: ti.template(), dst_d: ti.template(), dst_v: ti.template()):
         # one ring of empty (air) nodes takes the mean of its valid face neighbours
-        for I in ti.grouped(src_r):
+        ti.loop_config(serialize=self.serial)
+        for I in ti.grouped(ti.ndrange(self.shape[0], self.shape[1], self.shape[2])):
             dst_r[I] = src_r[I]
             dst_d[I] = src_d[I]
             dst_v[I] = src_v[I]
@@ -246,13 +268,15 @@ class SpikeGrid:
                     dst_d[I] = d.normalized(1e-12)
                     dst_v[I] = 3  # filled (air above the fluid)
 
-    @ti.kernel
-    def _update_state(self, dt_over_tau: ti.f32, off_ratio: ti.f32, height_per_ratio: ti.f32, cap: ti.f32):
+    @ti.func
+    def _update_state(self, dt_over_tau, off_ratio, height_per_ratio, cap):
         # hysteresis + first-order growth/decay (numpy twins: spikes.hysteresis_on, update_amplitude)
         decay = ti.exp(-dt_over_tau)
+        ti.loop_config(serialize=True)
         for a in range(11):
             self.stats[a] = 0
-        for I in ti.grouped(self.state_height):
+        ti.loop_config(serialize=self.serial)
+        for I in ti.grouped(ti.ndrange(self.shape[0], self.shape[1], self.shape[2])):
             r = self.ratio[I]
             on = self.on[I]
             if r > 1.0:
@@ -277,12 +301,13 @@ class SpikeGrid:
                 for a in ti.static(range(3)):
                     ti.atomic_add(self.stats[6 + a], ti.cast(hq * self.dir[I][a] * 4096.0, ti.i64))
 
-    @ti.kernel
+    @ti.func
     def _smooth_dir(self):
         # same filter on the direction (the air fill leaves kinks): gently curved spikes
-        for I in ti.grouped(self.dir):
+        ti.loop_config(serialize=self.serial)
+        for I in ti.grouped(ti.ndrange(self.shape[0], self.shape[1], self.shape[2])):
             acc = ti.Vector([0.0, 0.0, 0.0])
-            for c in ti.grouped(ti.ndrange(3, 3, 3)):
+            for c in ti.static(ti.grouped(ti.ndrange(3, 3, 3))):  # unrolled: 0.1 of the looped time
                 w = 1.0
                 for a in ti.static(range(3)):
                     w *= 2.0 if c[a] == 1 else 1.0
@@ -292,14 +317,16 @@ class SpikeGrid:
             self.dir_b[I] = self.dir[I]
             if self.valid[I] >= 1:
                 self.dir_b[I] = acc.normalized(1e-12)
-        for I in ti.grouped(self.dir):
+        ti.loop_config(serialize=self.serial)
+        for I in ti.grouped(ti.ndrange(self.shape[0], self.shape[1], self.shape[2])):
             self.dir[I] = self.dir_b[I]
 
-    @ti.kernel
+    @ti.func
     def _pack(self):
         # height (ramped by the Gaussian in metres: the on/off jump at the edge of the spiked
         # region becomes a ramp of ~a wavelength instead of a wall) with the direction
-        for I in ti.grouped(self.height):
+        ti.loop_config(serialize=self.serial)
+        for I in ti.grouped(ti.ndrange(self.shape[0], self.shape[1], self.shape[2])):
             d = self.dir[I]
             hh = self.height[I]
             self.height_dir[I] = ti.Vector([hh, d[0], d[1], d[2]])
@@ -307,11 +334,36 @@ class SpikeGrid:
                 ti.atomic_max(self.stats[9], ti.cast(hh / self.dxc_v[2] * 4096.0 + 1.0, ti.i64))
 
     @ti.kernel
-    def _lean(self, n: ti.math.vec3, lean: ti.f32):
+    def _update(self, x: ti.template(), h: ti.template(), n: ti.i32, inv_href: ti.f32, w_min: ti.f32,
+                dt_over_tau: ti.f32, off_ratio: ti.f32, height_per_ratio: ti.f32, cap: ti.f32,
+                rf0: ti.i32, rf1: ti.i32, rf2: ti.i32, rh0: ti.i32, rh1: ti.i32, rh2: ti.i32) -> ti.types.vector(11, ti.i64):
+        self._clear()
+        self._deposit(x, h, n, inv_href)
+        self._to_float()
+        # separable Gaussian of the deposit, x -> y -> z (fields are named, not swapped)
+        self._blur_field(self.wf, self.hf, self.wf_b, self.hf_b, 0, rf0)
+        self._blur_field(self.wf_b, self.hf_b, self.wf, self.hf, 1, rf1)
+        self._blur_field(self.wf, self.hf, self.wf_b, self.hf_b, 2, rf2)  # _finalize reads the _b pair
+        self._finalize(w_min)
+        for _ in ti.static(range(FILL_PASSES // 2)):  # even count: the result ends in the primary fields
+            self._fill(self.ratio, self.dir, self.valid, self.ratio_b, self.dir_b, self.valid_b)
+            self._fill(self.ratio_b, self.dir_b, self.valid_b, self.ratio, self.dir, self.valid)
+        self._smooth_dir()
+        self._update_state(dt_over_tau, off_ratio, height_per_ratio, cap)
+        self._blur_height(self.state_height, self.height, 0, rh0)
+        self._blur_height(self.height, self.h_b, 1, rh1)
+        self._blur_height(self.h_b, self.height, 2, rh2)
+        self._pack()
+        return ti.Vector([self.stats[a] for a in range(11)], ti.i64)
+
+    @ti.kernel
+    def _lean(self, n0: ti.f32, n1: ti.f32, n2: ti.f32, lean: ti.f32):
         # the direction spikes are displaced along, per node: only `lean` of the local field's
         # deviation from the mean direction n (spikes.lean_direction), unit. Done once per node
         # here instead of per march sample (which then normalises the trilinear mean only)
-        for I in ti.grouped(self.height_dir):
+        n = ti.Vector([n0, n1, n2])
+        ti.loop_config(serialize=self.serial)
+        for I in ti.grouped(ti.ndrange(self.shape[0], self.shape[1], self.shape[2])):
             hd = self.height_dir[I]
             d = ti.Vector([hd[1], hd[2], hd[3]]).normalized(1e-12)
             e = (n + lean * (d - n)).normalized(1e-12)
@@ -359,34 +411,17 @@ class SpikeGrid:
 
     def update(self, x, h, n, dt):
         """Deposit the field of n particles, update the spike state by dt, refresh k and origin."""
-        self._clear()
-        if h is not None and n > 0:
-            self._deposit(x, h, n, 1.0 / self.h_ref)
-        self._to_float()
-        rf, rh = self.radius
-        # separable Gaussian of the deposit, x -> y -> z (fields are named, not swapped: a kernel
-        # binds the fields it was compiled with)
-        self._blur_field(self.wf, self.hf, self.wf_b, self.hf_b, 0, rf[0])
-        self._blur_field(self.wf_b, self.hf_b, self.wf, self.hf, 1, rf[1])
-        self._blur_field(self.wf, self.hf, self.wf_b, self.hf_b, 2, rf[2])  # _finalize reads the _b pair
-        self._finalize(0.05)  # nodes with < 5 % of a particle's weight count as air
-        a = (self.ratio, self.dir, self.valid)
-        b = (self.ratio_b, self.dir_b, self.valid_b)
-        for _ in range(FILL_PASSES // 2):  # even count: the result ends in the primary fields
-            self._fill(*a, *b)
-            self._fill(*b, *a)
-        self._smooth_dir()
         m = self.model
         tau = m.time_constant
         dt_over_tau = 1e9 if tau <= 0.0 else float(dt) / tau
         hpr = m.beta * self.lambda_c  # height per (M / Mc): SpikeModel.height
         cap = m.cap * self.lambda_c
-        self._update_state(dt_over_tau, 1.0 - m.hysteresis, hpr, cap)
-        self._blur_height(self.state_height, self.height, 0, rh[0])
-        self._blur_height(self.height, self.h_b, 1, rh[1])
-        self._blur_height(self.h_b, self.height, 2, rh[2])
-        self._pack()
-        st = self.stats.to_numpy().astype(np.float64) / 4096.0
+        rf, rh = self.radius
+        # no field: nothing is deposited (x stands in for it; n = 0)
+        stats = self._update(x, x if h is None else h, 0 if h is None else int(n), 1.0 / self.h_ref,
+                             0.05,  # nodes with < 5 % of a particle's weight count as air
+                             dt_over_tau, 1.0 - m.hysteresis, hpr, cap, *rf, *rh)
+        st = np.asarray(stats, np.float64) / 4096.0
         # the largest smoothed height at surface/air nodes; interior nodes (stronger field nearer
         # the magnet) enter the trilinear height at the surface too: 25 % margin, at most the cap
         self.max_height = min(1.25 * st[9] * self.dxc[2], cap) if st[5] > 0.0 else 0.0
@@ -411,5 +446,5 @@ class SpikeGrid:
         else:
             self.origin = None
             self.k = 2.0 * math.pi / self.lambda_c
-        self._lean(ti.math.vec3(*(float(c) for c in self.mean_dir)), float(self.model.lean))
+        self._lean(*(float(c) for c in self.mean_dir), float(self.model.lean))
         return self.max_height

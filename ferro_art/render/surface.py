@@ -42,7 +42,11 @@ output); the three box filters of an axis run in one pass over each line; region
 parallel over (i, j) and serially along k (a 3-D range with run-time bounds divides twice per
 node). Together 0.55 of the earlier build's time on the default still (one-process A/B,
 benchmarks/bench_render.py --still), the same field to the bit where the passes are unchanged
-and to f32 rounding in the boxes (their intermediate sums now stay in f64).
+and to f32 rounding in the boxes (their intermediate sums now stay in f64). Issue 21 (the live
+frame, render.grid 64): the build is two kernels instead of twelve (their Python argument handling
+and thread-pool dispatches were a third of it), and each box pass runs LANES lines per thread in
+lockstep (a running sum is a chain of dependent adds; the lanes' chains overlap), the field the
+same to the bit.
 """
 
 import math
@@ -56,6 +60,14 @@ BLOCK = 4  # nodes per edge of an acceleration block (empty-space skipping)
 FLATTEN = 2.5  # recommended wide sigma (spacings) of the flattening (SurfaceGrid(flatten=FLATTEN))
 FLATTEN_TAU = 0.05  # coring threshold on phi_S - phi_L (fluid fraction)
 BOX_PASSES = 3  # box filters per axis that make the wide Gaussian
+LANES = 4  # lines per thread in the box passes (SurfaceGrid._box3)
+
+
+def on_host() -> bool:
+    """Taichi runs on the CPU (after ti.init): small loops then run serially, in the thread that
+    launched the kernel, instead of as parallel tasks (a thread-pool dispatch each, ~40 us on this
+    2-core machine, more than the loop). On a GPU they stay parallel."""
+    return ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
 
 
 def box_widths(sigma_cells: float, n: int = BOX_PASSES) -> list:
@@ -190,6 +202,7 @@ class SurfaceGrid:
 
     def __init__(self, container_size, cells_longest: int, particle_spacing: float, smoothing: float = 0.8,
                  flatten: float = 0.0):
+        self.serial = on_host()
         self.size = np.asarray(container_size, float)
         self.shape, self.dx = grid_shape(self.size, cells_longest)
         self.spacing = float(particle_spacing)
@@ -234,8 +247,8 @@ class SurfaceGrid:
             self.sigma_wide = max(self.flatten * self.spacing, self.sigma_fine)
             self.box = [box_widths(self.sigma_wide / self.dx[a]) for a in range(3)]
             self.wide = ti.field(ti.f32, shape=self.shape)  # phi_L (and ping-pong buffer)
-            # a line of _box3's local buffer: the axis plus the later boxes' radii at both ends
-            self._box_len = max(self.shape[a] + 2 * sum(w // 2 for w in self.box[a][1:]) for a in range(3))
+            # a line of _box3's local buffer: the axis plus the boxes' radii at both ends
+            self._box_len = max(self.shape[a] + 2 * sum(w // 2 for w in self.box[a]) for a in range(3))
             self.wtmp = ti.field(ti.f32, shape=self.shape)
             # |grad phi_L| per axis <= the box kernel's peak tap / dx (unimodal taps, phi in [0, 1]);
             # sqrt(3) for any direction. phi_S: 1 / (sigma_S sqrt(2 pi)).
@@ -251,20 +264,21 @@ class SurfaceGrid:
         self.region = self._prev
 
     # ------------------------------------------------------------------ kernels
-    @ti.kernel
-    def _clear_mass(self, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32)):
+    @ti.func
+    def _clear_mass(self, lo, hi):
         # only where the last deposit wrote (its node bbox). Here and below, region loops run in
         # parallel over (i, j) and serially along k: a 3-D ndrange with bounds known only at run
         # time divides twice per node to find (i, j, k), 4.5x the time of the store itself
         for i, j in ti.ndrange((lo[0], hi[0]), (lo[1], hi[1])):
             for k in range(lo[2], hi[2]):
                 self.mass[i, j, k] = 0
+        ti.loop_config(serialize=self.serial)
         for a in range(3):
             self.bbox[a] = 1 << 30
             self.bbox[a + 3] = -1
 
-    @ti.kernel
-    def _deposit(self, x: ti.template(), n: ti.i32):
+    @ti.func
+    def _deposit(self, x: ti.template(), n):
         # trilinear deposit with integer atomics (order independent -> deterministic)
         for p in range(n):
             g = x[p] / self.dx_v
@@ -281,8 +295,8 @@ class SurfaceGrid:
                     w *= f[a] if c[a] == 1 else 1.0 - f[a]
                 ti.atomic_add(self.mass[i0 + ti.Vector(c)], ti.cast(w * _FIXED + 0.5, ti.i32))
 
-    @ti.kernel
-    def _zero_region(self, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32)):
+    @ti.func
+    def _zero_region(self, lo, hi):
         for i, j in ti.ndrange((lo[0], hi[0]), (lo[1], hi[1])):
             for k in range(lo[2], hi[2]):
                 self.phi[i, j, k] = 0.0
@@ -304,10 +318,8 @@ class SurfaceGrid:
             v = ti.cast(src[J], ti.f64)
         return v
 
-    @ti.kernel
-    def _gauss(self, src: ti.template(), dst: ti.template(), axis: ti.template(), scale: ti.f32,
-               lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32), vlo: ti.i32, vhi: ti.i32,
-               zlo: ti.i32, zhi: ti.i32):
+    @ti.func
+    def _gauss(self, src: ti.template(), dst: ti.template(), axis: ti.template(), scale, lo, hi, vlo, vhi, zlo, zhi):
         # the Gaussian along axis into dst over [lo, hi): one line per thread, its 2r + 1 inputs in
         # a sliding window, so each output costs one read instead of 2r + 1 (0.6 of the per-node
         # form's time); the taps are summed in the same order as before. Inputs are mirrored at
@@ -338,9 +350,8 @@ class SurfaceGrid:
                 J[axis] = i
                 dst[J] = acc * scale
 
-    @ti.kernel
-    def _box3(self, src: ti.template(), dst: ti.template(), axis: ti.template(), scale: ti.f64,
-              lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32), vlo: ti.i32, vhi: ti.i32):
+    @ti.func
+    def _box3(self, src: ti.template(), dst: ti.template(), axis: ti.template(), scale, lo, hi, vlo, vhi):
         # the BOX_PASSES box filters of one axis in one pass over each line (one line per thread,
         # in a local buffer: the lines of a pass no longer go through memory between passes,
         # 0.2-0.3 of the separate passes' time). The first box runs over the output range widened
@@ -349,44 +360,56 @@ class SurfaceGrid:
         # the widened part equals the mirrored values the later boxes read. Each box is a running
         # sum in f64 (exact on the integer deposit), done in place: the value a step drops is kept
         # before it is overwritten.
+        # Lanes: LANES neighbouring lines per thread, in lockstep. A running sum is one chain of
+        # dependent f64 adds per line (latency-bound); the lanes' chains are independent, so the
+        # core overlaps them (0.4-0.5 of the one-line time). Each lane does exactly the one-line
+        # arithmetic, so the field is the same to the bit; a lane past the range repeats the last
+        # line and writes nothing.
         rs = ti.static([w // 2 for w in self.box[axis]])
         assert ti.static(len(rs) == 3)
         r1, r2, r3 = ti.static(rs[0], rs[1], rs[2])
         b = ti.static((axis + 1) % 3)
         c = ti.static((axis + 2) % 3)
-        for u, v in ti.ndrange((lo[b], hi[b]), (lo[c], hi[c])):
-            I = ti.Vector([0, 0, 0])
-            I[b] = u
-            I[c] = v
-            buf = ti.Vector([0.0] * ti.static(self._box_len), dt=ti.f64)
+        L = ti.static(LANES)
+        nv = (hi[c] - lo[c] + L - 1) // L
+        for u, vq in ti.ndrange((lo[b], hi[b]), (0, nv)):
+            buf = ti.Matrix([[0.0] * ti.static(self._box_len) for _ in range(L)], dt=ti.f64)
             e0 = lo[axis] - r2 - r3
             n1 = hi[axis] - lo[axis] + 2 * (r2 + r3)
-            acc = ti.cast(0.0, ti.f64)
-            for t in range(-r1, r1 + 1):
-                acc += self._fetch(src, axis, I, e0 + t, vlo, vhi)
-            buf[0] = acc
-            for k in range(1, n1):
-                acc += self._fetch(src, axis, I, e0 + k + r1, vlo, vhi) - self._fetch(src, axis, I, e0 + k - r1 - 1, vlo, vhi)
-                buf[k] = acc
-            for q in ti.static(range(2)):  # the second and third boxes, in place
-                rq = ti.static(r2 if q == 0 else r3)
-                nq = n1 - 2 * r2 if q == 0 else n1 - 2 * (r2 + r3)
-                acc = ti.cast(0.0, ti.f64)
-                for t in range(2 * rq + 1):
-                    acc += buf[t]
-                old = buf[0]
-                buf[0] = acc
+            # the input lines, each value fetched once (the first box read most twice)
+            for k in range(n1 + 2 * r1):
+                for l in ti.static(range(L)):
+                    I = ti.Vector([0, 0, 0])
+                    I[b] = u
+                    I[c] = ti.min(lo[c] + vq * L + l, hi[c] - 1)
+                    buf[l, k] = self._fetch(src, axis, I, e0 - r1 + k, vlo, vhi)
+            for q in ti.static(range(3)):  # the three boxes, in place
+                rq = ti.static(rs[q])
+                nq = n1 if q == 0 else (n1 - 2 * r2 if q == 1 else n1 - 2 * (r2 + r3))
+                acc = ti.Vector([0.0] * L, dt=ti.f64)
+                old = ti.Vector([0.0] * L, dt=ti.f64)
+                for l in ti.static(range(L)):
+                    for t in range(2 * rq + 1):
+                        acc[l] += buf[l, t]
+                    old[l] = buf[l, 0]
+                    buf[l, 0] = acc[l]
                 for k in range(1, nq):
-                    acc += buf[k + 2 * rq] - old
-                    old = buf[k]
-                    buf[k] = acc
-            for k in range(hi[axis] - lo[axis]):
-                J = I
-                J[axis] = lo[axis] + k
-                dst[J] = ti.cast(buf[k] * scale, ti.f32)
+                    for l in ti.static(range(L)):
+                        acc[l] += buf[l, k + 2 * rq] - old[l]
+                        old[l] = buf[l, k]
+                        buf[l, k] = acc[l]
+            for l in ti.static(range(L)):
+                v = lo[c] + vq * L + l
+                if v < hi[c]:
+                    for k in range(hi[axis] - lo[axis]):
+                        J = ti.Vector([0, 0, 0])
+                        J[b] = u
+                        J[c] = v
+                        J[axis] = lo[axis] + k
+                        dst[J] = ti.cast(buf[l, k] * scale, ti.f32)
 
-    @ti.kernel
-    def _core(self, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32), tau: ti.f32):
+    @ti.func
+    def _core(self, lo, hi, tau):
         # phi = phi_S - b(phi_S) d tau^2 / (d^2 + tau^2), d = phi_S - phi_L (flatten_numpy)
         t2 = tau * tau
         for i, j in ti.ndrange((lo[0], hi[0]), (lo[1], hi[1])):
@@ -396,34 +419,76 @@ class SurfaceGrid:
                 w = ti.min(ti.max(4.0 * p * (1.0 - p), 0.0), 1.0)
                 self.phi[i, j, k] = p - w * d * t2 / (d * d + t2)
 
-    def _flatten(self, blo, bhi, lo, hi, unit):
-        """phi_L over the region [lo, hi) from the deposit (nodes [blo, bhi)), then the coring."""
-        V = lambda a: ti.Vector([int(v) for v in a])  # noqa: E731
+    # The build is two kernels: _splat (clear what the last frame wrote, deposit; returns the
+    # deposit's node box) and _blur (every pass over its own range, the ranges handed over in one
+    # int32 array, _bounds). Each pass is the former kernel of its name, unchanged; as separate
+    # kernels their Python call overhead (vector arguments ~35 us each) was a third of the stage
+    # at render.grid 64 (issue 21).
+    _G, _X, _C, _B = 0, 30, 54, 60  # offsets in the bounds array: 3 Gaussian, 3 box passes, core, block max
+    _NB = 66
+
+    @ti.func
+    def _vec(self, bnd: ti.template(), o: ti.template()):
+        return ti.Vector([bnd[o], bnd[o + 1], bnd[o + 2]])
+
+    @ti.kernel
+    def _splat(self, x: ti.template(), n: ti.i32, prev: ti.types.ndarray(dtype=ti.i32, ndim=1)) -> ti.types.vector(6, ti.i32):
+        # prev: last frame's deposit box (lo, hi) and region (lo, hi)
+        self._clear_mass(self._vec(prev, 0), self._vec(prev, 3))
+        self._zero_region(self._vec(prev, 6), self._vec(prev, 9))
+        self._deposit(x, n)
+        return ti.Vector([self.bbox[a] for a in range(6)])
+
+    @ti.kernel
+    def _blur(self, bnd: ti.types.ndarray(dtype=ti.i32, ndim=1), unit: ti.f32, s0: ti.f64, s1: ti.f64, s2: ti.f64,
+              tau: ti.f32):
+        G = ti.static(self._G)
+        for a in ti.static(range(3)):
+            src = ti.static((self.mass, self.phi, self.tmp)[a])
+            dst = ti.static((self.phi, self.tmp, self.phi)[a])
+            o = ti.static(G + 10 * a)
+            self._gauss(src, dst, a, unit if a == 0 else 1.0, self._vec(bnd, o), self._vec(bnd, o + 3),
+                        bnd[o + 6], bnd[o + 7], bnd[o + 8], bnd[o + 9])
+        if ti.static(self.flatten > 0.0):
+            X = ti.static(self._X)
+            for a in ti.static(range(3)):
+                src = ti.static((self.mass, self.wide, self.wtmp)[a])
+                dst = ti.static((self.wide, self.wtmp, self.wide)[a])  # an odd number of passes ends in wide
+                o = ti.static(X + 8 * a)
+                self._box3(src, dst, a, (s0, s1, s2)[a], self._vec(bnd, o), self._vec(bnd, o + 3), bnd[o + 6], bnd[o + 7])
+            self._core(self._vec(bnd, self._C), self._vec(bnd, self._C + 3), tau)
+        self._block_max(self._vec(bnd, self._B), self._vec(bnd, self._B + 3))
+
+    def _flatten_bounds(self, bnd, blo, bhi, lo, hi, unit):
+        """phi_L over the region [lo, hi) from the deposit (nodes [blo, bhi)), then the coring:
+        the box passes' ranges into bnd; returns their scales."""
         shape = np.array(self.shape)
         # per axis, lines over the other two: along the processed axes their final range, along
         # the others the deposit's; the output along the axis: the region, where it can be non-zero
         cur_lo, cur_hi = list(blo), list(bhi)
-        src = self.mass
-        bufs = (self.wide, self.wtmp, self.wide)
+        scales = []
         for a in range(3):
             reach = sum(w // 2 for w in self.box[a])
             llo, lhi = list(cur_lo), list(cur_hi)
             llo[a], lhi[a] = max(lo[a], blo[a] - reach, 0), min(hi[a], bhi[a] + reach, shape[a])
-            scale = (unit if a == 0 else 1.0) / float(np.prod(self.box[a]))
-            self._box3(src, bufs[a], a, scale, V(llo), V(lhi), int(blo[a]), int(bhi[a]))
-            src = bufs[a]
+            scales.append((unit if a == 0 else 1.0) / float(np.prod(self.box[a])))
+            o = self._X + 8 * a
+            bnd[o:o + 8] = [*llo, *lhi, int(blo[a]), int(bhi[a])]
             cur_lo[a], cur_hi[a] = llo[a], lhi[a]
-        assert src is self.wide  # an odd number of passes ends in self.wide
-        self._core(V(lo), V(hi), self.flatten_tau)
+        bnd[self._C:self._C + 6] = [*lo, *hi]
+        return scales
 
-    @ti.kernel
-    def _block_max(self, lo: ti.types.vector(3, ti.i32), hi: ti.types.vector(3, ti.i32)):
+    @ti.func
+    def _block_max(self, lo, hi):
         # max of phi over each block's nodes (corners included): trilinear phi inside a block
         # never exceeds it, so a block with max < ISO holds no surface. Only blocks in
         # [lo, hi) can have changed (phi is 0 outside this and last frame's region); the
         # occupancy is reset everywhere (last frame's spike dilation).
-        for b in ti.grouped(self.occ):
-            self.occ[b] = 0
+        ti.loop_config(serialize=self.serial)  # 4k blocks: less than a parallel loop's dispatch
+        for b0 in range(self.block_shape[0]):
+            for b1 in range(self.block_shape[1]):
+                for b2 in range(self.block_shape[2]):
+                    self.occ[b0, b1, b2] = 0
         for b0, b1 in ti.ndrange((lo[0], hi[0]), (lo[1], hi[1])):
             for b2 in range(lo[2], hi[2]):
                 m = 0.0
@@ -472,14 +537,13 @@ class SurfaceGrid:
 
     def build(self, x, n: int):
         """Fluid fraction from the first n positions of ti.Vector.field(3) x (m)."""
-        V = lambda a: ti.Vector([int(v) for v in a])  # noqa: E731
-        self._clear_mass(V(self._prev_bbox[0]), V(self._prev_bbox[1]))
-        if n > 0:
-            self._deposit(x, n)
-        bb = self.bbox.to_numpy()
         plo, phi_ = self._prev
-        self._zero_region(V(plo), V(phi_))
+        prev = np.array([*self._prev_bbox[0], *self._prev_bbox[1], *plo, *phi_], np.int32)
+        bb = np.asarray(self._splat(x, max(int(n), 0), prev))
         shape = np.array(self.shape)
+        bnd = np.zeros(self._NB, np.int32)  # every pass empty unless set below
+        unit = self.particle_volume / float(np.prod(self.dx)) / _FIXED
+        scales = [0.0, 0.0, 0.0]
         if n <= 0 or bb[3] < 0:
             self.region = (np.zeros(3, int), np.zeros(3, int))
             self._prev_bbox = (np.zeros(3, int), np.zeros(3, int))
@@ -489,26 +553,25 @@ class SurfaceGrid:
             r = np.array(self.radius)
             lo = np.maximum(blo - r, 0)
             hi = np.minimum(bhi + r, shape)
-            unit = self.particle_volume / float(np.prod(self.dx)) / _FIXED
             # each pass covers only where its output can be non-zero: x spreads along x, ...
             n = [int(v) for v in shape]
-            self._gauss(self.mass, self.phi, 0, unit, V([lo[0], blo[1], blo[2]]), V([hi[0], bhi[1], bhi[2]]),
-                        0, n[0], 0, n[2])
+            G = self._G
+            bnd[G:G + 10] = [lo[0], blo[1], blo[2], hi[0], bhi[1], bhi[2], 0, n[0], 0, n[2]]
             # the y pass also writes 0 in the layers the z pass reads beyond the deposit's (no guard
             # there; phi is 0 outside the rows the x pass wrote: everything outside the last region
             # was zeroed)
             zlo, zhi = max(int(blo[2]) - 2 * r[2], 0), min(int(bhi[2]) + 2 * r[2], n[2])
-            self._gauss(self.phi, self.tmp, 1, 1.0, V([lo[0], lo[1], zlo]), V([hi[0], hi[1], zhi]),
-                        0, n[1], int(blo[2]), int(bhi[2]))
-            self._gauss(self.tmp, self.phi, 2, 1.0, V(lo), V(hi), zlo, zhi, 0, n[2])
+            bnd[G + 10:G + 20] = [lo[0], lo[1], zlo, hi[0], hi[1], zhi, 0, n[1], int(blo[2]), int(bhi[2])]
+            bnd[G + 20:G + 30] = [*lo, *hi, zlo, zhi, 0, n[2]]
             if self.flatten > 0.0:
-                self._flatten(blo, bhi, lo, hi, unit)
+                scales = self._flatten_bounds(bnd, blo, bhi, lo, hi, unit)
             self.region = (lo, hi)
         # blocks touching this or last frame's region
         ulo = np.minimum(self.region[0], plo) if self.region[1].any() else plo
         uhi = np.maximum(self.region[1], phi_)
         nb = np.array(self.block_shape)
-        self._block_max(V(np.clip(ulo // BLOCK - 1, 0, nb)), V(np.clip(uhi // BLOCK + 1, 0, nb)))
+        bnd[self._B:self._B + 6] = [*np.clip(ulo // BLOCK - 1, 0, nb), *np.clip(uhi // BLOCK + 1, 0, nb)]
+        self._blur(bnd, unit, *scales, self.flatten_tau)
         self._prev = self.region
 
     def dilate_blocks(self, reach_m: float, height=None, direction=None, up_fraction=1.0, down_fraction=1.0, spread=0.5):
@@ -551,15 +614,19 @@ class SurfaceGrid:
             self._dilate(self.occ_tmp, self.occ_tmp2, 2, *rr[2])
             self._or_occ()
             return
-        self._reach(height, ti.math.vec3(*per_m), float(up_fraction), float(down_fraction),
-                    ti.math.ivec3(*sgn), ti.math.ivec3(*lateral))
-        self._copy(self.occ_tmp, self.occ)
+        # scalar arguments: a vector argument costs ~35 us of Python per call on this CPU
+        self._reach(height, *(float(v) for v in per_m), float(up_fraction), float(down_fraction),
+                    *(int(v) for v in sgn), *(int(v) for v in lateral))
 
     @ti.kernel
-    def _reach(self, height: ti.template(), per_m: ti.math.vec3, up: ti.f32, down: ti.f32,
-               sgn: ti.math.ivec3, lateral: ti.math.ivec3):
+    def _reach(self, height: ti.template(), pm0: ti.f32, pm1: ti.f32, pm2: ti.f32, up: ti.f32, down: ti.f32,
+               s0: ti.i32, s1: ti.i32, s2: ti.i32, l0: ti.i32, l1: ti.i32, l2: ti.i32):
         # gather: block b may hold surface if a fluid block s lies in its own spikes' reach,
-        # s in [b - f, b + k] per axis (f: the rise along +axis when n_a >= 0, k: the sink)
+        # s in [b - f, b + k] per axis (f: the rise along +axis when n_a >= 0, k: the sink);
+        # into occ_tmp, then copied to occ (the gather reads occ)
+        per_m = ti.Vector([pm0, pm1, pm2])
+        sgn = ti.Vector([s0, s1, s2])
+        lateral = ti.Vector([l0, l1, l2])
         for b in ti.grouped(self.occ):
             a = 0.0
             for c in ti.static(ti.ndrange(2, 2, 2)):
@@ -586,6 +653,11 @@ class SurfaceGrid:
                             hit = ti.max(hit, self.occ[i, j, l])
             self.occ_tmp[b] = hit
             self.block_amp[b] = a if hit == 1 else 0.0
+        ti.loop_config(serialize=self.serial)  # 4k blocks: less than a parallel loop's dispatch
+        for i in range(self.block_shape[0]):
+            for j in range(self.block_shape[1]):
+                for l in range(self.block_shape[2]):
+                    self.occ[i, j, l] = self.occ_tmp[i, j, l]
 
     @ti.kernel
     def _copy(self, src: ti.template(), dst: ti.template()):

@@ -166,3 +166,25 @@ def test_flattened_fraction_matches_numpy_twin():
     g.build(x, 50)
     ref50 = fluid_fraction_numpy(P[:50], s**3, size, 32, SMOOTHING * s, FLATTEN * s)
     assert np.max(np.abs(g.phi.to_numpy() - ref50)) < 1e-5
+
+
+def test_blur_in_three_parts_gives_the_one_kernel_field():
+    # where SPIR-V cannot compile the three box passes in one kernel the blur runs as three
+    # kernels (surface.fuses_array_passes): the same passes in the same order, so the field, the
+    # wide field and the block grids equal the one kernel's to the bit, frame after frame
+    # (a shrinking and a moving set: what the last frame wrote is cleared the same way)
+    from ferro_art.render.surface import fuses_array_passes
+
+    if not fuses_array_passes():
+        pytest.skip("this backend compiles the blur in three parts only")
+    size, s = (0.02, 0.02, 0.02), 0.001
+    rng = np.random.default_rng(7)
+    P = np.concatenate([rng.uniform(0, 0.02, (600, 3)) * [1, 1, 0.3],
+                        rng.uniform(0.004, 0.016, (100, 3))]).astype(np.float32)
+    one, three = (SurfaceGrid(size, 32, s, SMOOTHING, flatten=FLATTEN, fused=f) for f in (True, False))
+    assert one.fused and not three.fused
+    for frame in (P, P[:80], np.clip(P + [0.003, -0.002, 0.001], 0, 0.02).astype(np.float32)):
+        for g in (one, three):
+            build(g, frame)
+        for name in ("phi", "wide", "block_max", "occ"):
+            assert np.array_equal(getattr(one, name).to_numpy(), getattr(three, name).to_numpy()), name

@@ -70,6 +70,19 @@ def on_host() -> bool:
     return ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
 
 
+def fuses_array_passes() -> bool:
+    """Several parallel loops that each keep a local array indexed at run time (the box passes'
+    line buffers, SurfaceGrid._box3) can share one kernel: true on the LLVM backends (CPU, CUDA).
+
+    Taichi 1.7's scalarize pass (ExtractLocalPointers) makes one constant per element offset of
+    such arrays for the whole kernel and places it in the first offloaded task (top-level loop)
+    that uses it; later tasks refer to that one. LLVM constants are module-wide, so that works;
+    SPIR-V (Vulkan, Metal) compiles each task on its own and the later task's reference fails
+    (``spirv_ir_builder: query_value Value "tmpN" does not yet exist``). A kernel with one such
+    loop compiles everywhere (a minimal two-loop kernel reproduces it; bounds play no part)."""
+    return ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64, ti.cuda, ti.amdgpu)
+
+
 def box_widths(sigma_cells: float, n: int = BOX_PASSES) -> list:
     """Odd box widths whose n-fold convolution has variance sigma_cells^2 (as near as odd widths give)."""
     s2 = float(sigma_cells) ** 2
@@ -201,8 +214,11 @@ class SurfaceGrid:
     """
 
     def __init__(self, container_size, cells_longest: int, particle_spacing: float, smoothing: float = 0.8,
-                 flatten: float = 0.0):
+                 flatten: float = 0.0, fused=None):
         self.serial = on_host()
+        # the box passes in the one blur kernel (None: where the backend compiles that); False: one
+        # box pass per kernel, three kernels (fuses_array_passes; tests compare the two on the CPU)
+        self.fused = fuses_array_passes() if fused is None else bool(fused)
         self.size = np.asarray(container_size, float)
         self.shape, self.dx = grid_shape(self.size, cells_longest)
         self.spacing = float(particle_spacing)
@@ -423,9 +439,11 @@ class SurfaceGrid:
     # deposit's node box) and _blur (every pass over its own range, the ranges handed over in one
     # int32 array, _bounds). Each pass is the former kernel of its name, unchanged; as separate
     # kernels their Python call overhead (vector arguments ~35 us each) was a third of the stage
-    # at render.grid 64 (issue 21).
+    # at render.grid 64 (issue 21). Where the backend cannot compile the three box passes in one
+    # kernel (SPIR-V: fuses_array_passes), _blur runs as three parts, one box pass each.
     _G, _X, _C, _B = 0, 30, 54, 60  # offsets in the bounds array: 3 Gaussian, 3 box passes, core, block max
     _NB = 66
+    ALL = -1  # _blur's part: every pass
 
     @ti.func
     def _vec(self, bnd: ti.template(), o: ti.template()):
@@ -441,23 +459,31 @@ class SurfaceGrid:
 
     @ti.kernel
     def _blur(self, bnd: ti.types.ndarray(dtype=ti.i32, ndim=1), unit: ti.f32, s0: ti.f64, s1: ti.f64, s2: ti.f64,
-              tau: ti.f32):
+              tau: ti.f32, part: ti.template()):
+        # part ALL: every pass, in this order; 0: the Gaussians and the x box, 1: the y box,
+        # 2: the z box, the coring and the block max (the same passes in the same order, so the
+        # three parts give the field of the one kernel to the bit)
         G = ti.static(self._G)
-        for a in ti.static(range(3)):
-            src = ti.static((self.mass, self.phi, self.tmp)[a])
-            dst = ti.static((self.phi, self.tmp, self.phi)[a])
-            o = ti.static(G + 10 * a)
-            self._gauss(src, dst, a, unit if a == 0 else 1.0, self._vec(bnd, o), self._vec(bnd, o + 3),
-                        bnd[o + 6], bnd[o + 7], bnd[o + 8], bnd[o + 9])
+        if ti.static(part == self.ALL or part == 0):
+            for a in ti.static(range(3)):
+                src = ti.static((self.mass, self.phi, self.tmp)[a])
+                dst = ti.static((self.phi, self.tmp, self.phi)[a])
+                o = ti.static(G + 10 * a)
+                self._gauss(src, dst, a, unit if a == 0 else 1.0, self._vec(bnd, o), self._vec(bnd, o + 3),
+                            bnd[o + 6], bnd[o + 7], bnd[o + 8], bnd[o + 9])
         if ti.static(self.flatten > 0.0):
             X = ti.static(self._X)
             for a in ti.static(range(3)):
-                src = ti.static((self.mass, self.wide, self.wtmp)[a])
-                dst = ti.static((self.wide, self.wtmp, self.wide)[a])  # an odd number of passes ends in wide
-                o = ti.static(X + 8 * a)
-                self._box3(src, dst, a, (s0, s1, s2)[a], self._vec(bnd, o), self._vec(bnd, o + 3), bnd[o + 6], bnd[o + 7])
-            self._core(self._vec(bnd, self._C), self._vec(bnd, self._C + 3), tau)
-        self._block_max(self._vec(bnd, self._B), self._vec(bnd, self._B + 3))
+                if ti.static(part == self.ALL or part == a):
+                    src = ti.static((self.mass, self.wide, self.wtmp)[a])
+                    dst = ti.static((self.wide, self.wtmp, self.wide)[a])  # an odd number of passes ends in wide
+                    o = ti.static(X + 8 * a)
+                    self._box3(src, dst, a, (s0, s1, s2)[a], self._vec(bnd, o), self._vec(bnd, o + 3), bnd[o + 6],
+                               bnd[o + 7])
+        if ti.static(part == self.ALL or part == 2):
+            if ti.static(self.flatten > 0.0):
+                self._core(self._vec(bnd, self._C), self._vec(bnd, self._C + 3), tau)
+            self._block_max(self._vec(bnd, self._B), self._vec(bnd, self._B + 3))
 
     def _flatten_bounds(self, bnd, blo, bhi, lo, hi, unit):
         """phi_L over the region [lo, hi) from the deposit (nodes [blo, bhi)), then the coring:
@@ -571,7 +597,11 @@ class SurfaceGrid:
         uhi = np.maximum(self.region[1], phi_)
         nb = np.array(self.block_shape)
         bnd[self._B:self._B + 6] = [*np.clip(ulo // BLOCK - 1, 0, nb), *np.clip(uhi // BLOCK + 1, 0, nb)]
-        self._blur(bnd, unit, *scales, self.flatten_tau)
+        if self.fused or self.flatten <= 0.0:  # without flattening there are no box passes
+            self._blur(bnd, unit, *scales, self.flatten_tau, self.ALL)
+        else:
+            for part in range(3):
+                self._blur(bnd, unit, *scales, self.flatten_tau, part)
         self._prev = self.region
 
     def dilate_blocks(self, reach_m: float, height=None, direction=None, up_fraction=1.0, down_fraction=1.0, spread=0.5):

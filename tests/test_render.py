@@ -330,6 +330,18 @@ def test_lattice_flows_with_a_moving_magnet(scene):
     assert 0.5 * step < np.median(shifts) < 2.0 * step
 
 
+def test_march_starts_at_the_highest_occupied_block(scene):
+    # rays start where they come down to the highest occupied block layer (issue 21); that layer
+    # is found by a scan in the march kernel, which once came out low on Vulkan (an atomic in an
+    # inner loop) and rays then skipped the fluid
+    r, P = scene
+    r.reset_spikes()
+    r.render_numpy(P, uniform_field(len(P), 1.6))
+    occ = r.surface.occ.to_numpy()
+    assert occ.any()
+    assert r.marcher.occ_top[None] == int(np.nonzero(occ.any(axis=(0, 1)))[0].max())
+
+
 def test_frame_record_packs_every_member_exactly(scene):
     # issue 21: the frame record goes to the march as one flat float32 array (params.pack), not
     # a struct argument; every member arrives as float32 rounds it (integers exactly)

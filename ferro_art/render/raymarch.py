@@ -460,13 +460,16 @@ class RayMarcher:
         # near; elsewhere it is traced. One kernel so trace() is compiled once. tone = 1: this is
         # the frame's last pass, and each pixel, final at the end of its iteration, is toned into
         # dest (the tone-map pass and the read-back of `out` folded in; _tonemap is the twin).
-        # the highest occupied layer, as of this pass (a 4k-block scan; serial on the CPU)
+        # the highest occupied layer, as of this pass (a 4k-block scan; serial on the CPU). One
+        # 3-D loop: the atomic in an inner loop of a parallel one came out wrong on Vulkan
+        # (lavapipe, Taichi 1.7.4: the inner loop stopped after a few iterations, the top was 1
+        # instead of 4 and rays skipped the fluid); at a loop's top level it is right
         self.occ_top[None] = -1
+        nb = ti.static(self.surf.block_shape)
         ti.loop_config(serialize=self.serial)
-        for i in range(self.surf.block_shape[0]):
-            for j, k in ti.ndrange(self.surf.block_shape[1], self.surf.block_shape[2]):
-                if self.surf.occ[i, j, k] == 1:
-                    ti.atomic_max(self.occ_top[None], k)
+        for i, j, k in ti.ndrange(nb[0], nb[1], nb[2]):
+            if self.surf.occ[i, j, k] == 1:
+                ti.atomic_max(self.occ_top[None], k)
         for y, x in self.img:
             even = x % 2 == 0 and y % 2 == 0
             nq = 0

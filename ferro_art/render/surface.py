@@ -44,9 +44,9 @@ node). Together 0.55 of the earlier build's time on the default still (one-proce
 benchmarks/bench_render.py --still), the same field to the bit where the passes are unchanged
 and to f32 rounding in the boxes (their intermediate sums now stay in f64). Issue 21 (the live
 frame, render.grid 64): the build is two kernels instead of twelve (their Python argument handling
-and thread-pool dispatches were a third of it), and each box pass runs LANES lines per thread in
-lockstep (a running sum is a chain of dependent adds; the lanes' chains overlap), the field the
-same to the bit.
+and thread-pool dispatches were a third of it; four on SPIR-V backends, see fuses_array_passes),
+and each box pass runs LANES lines per thread in lockstep (a running sum is a chain of dependent
+adds; the lanes' chains overlap), the field the same to the bit.
 """
 
 import math

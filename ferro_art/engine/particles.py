@@ -31,6 +31,7 @@ class Particles:
         self.x = vec(n)  # position [m]
         self.v = vec(nf)  # velocity [m/s]
         self.a = vec(nf)  # non-pressure acceleration [m/s^2]
+        self.v_last = vec(nf)  # velocity at the last step's dt choice: the net acceleration (timestep.py)
         self.vol = ti.field(ti.f32, n)  # volume [m^3]
         self.rho = ti.field(ti.f32, nf)  # density / rho0
         self.factor = ti.field(ti.f32, nf)  # DFSPH factor a_i [m^2]

@@ -70,6 +70,8 @@ class StepStats:
     dt_limit: str = ""
     dt_limit_free: str = ""  # the limit of the free step, before a frame's end shortened it ("frame")
     max_speed: float = 0.0
+    max_acceleration: float = 0.0  # the largest non-pressure acceleration (m/s^2)
+    net_acceleration: float = 0.0  # the largest net one over the last step, the acceleration limit's (timestep.py)
     density_iterations: int = 0
     divergence_iterations: int = 0
     density_error: float = 0.0
@@ -194,6 +196,8 @@ class Simulation:
             p.walls.gamma[None] = self.boundary_gamma
         p.v.fill(0.0)
         p.a.fill(0.0)
+        p.v_last.fill(0.0)
+        self.net_valid = False  # p.v_last holds the velocities of the last step's dt choice (_choose_dt)
         self.pressure.reset()
         if self.magnetics is not None:
             self.magnetics.reset()
@@ -275,7 +279,11 @@ class Simulation:
 
     def _choose_dt(self, max_dt):
         s, st = self.scene, self.stats
-        vmax, amax, bad, dropped, lost, most = max_speed_and_acceleration(self.p)
+        # the net acceleration over the last step (timestep.py): with an implicit pressure only, and
+        # once there is a last step
+        net = self.net_valid and self.pressure.name == "dfsph" and self.dt > 0
+        vmax, amax, bad, dropped, lost, most, anet = max_speed_and_acceleration(self.p, 1.0 / self.dt if net else 0.0)
+        self.net_valid = True
         st.neighbour_overflow, st.neighbour_overflow_particles, st.neighbour_max = int(dropped), int(lost), int(most)
         if dropped > 0:
             self.neighbour_overflow_steps += 1
@@ -284,7 +292,9 @@ class Simulation:
         if bad > 0:
             raise SimulationError(f"t = {self.time:.5f} s, step {self.steps}: {int(bad)} particles have NaN/Inf state; stopping")
         vmax, amax = float(vmax), float(amax)  # Python floats: dt and time stay float64, never float32
-        dt, st.dt_limit = choose_dt(s.solver, s.material, self.h, self.p.spacing, vmax, amax, self.pressure.dt_limits(self.h, vmax))
+        st.max_acceleration, st.net_acceleration = amax, float(anet) if net else amax
+        dt, st.dt_limit = choose_dt(s.solver, s.material, self.h, self.p.spacing, vmax, st.net_acceleration,
+                                    self.pressure.dt_limits(self.h, vmax))
         self.dt_free = dt  # the step the limits allow, before a frame's end shortens it (step_toward)
         st.dt_limit_free = st.dt_limit
         if max_dt is not None and max_dt < dt:
@@ -292,7 +302,7 @@ class Simulation:
         if dt < s.solver.min_dt and st.dt_limit != "frame":
             raise SimulationError(
                 f"t = {self.time:.5f} s: time step {dt:.3g} s ({st.dt_limit} limit, v_max {vmax:.3g} m/s, "
-                f"a_max {amax:.3g} m/s^2) fell below solver.min_dt = {s.solver.min_dt:g} s; stopping"
+                f"a_max {amax:.3g} m/s^2, net {st.net_acceleration:.3g}) fell below solver.min_dt = {s.solver.min_dt:g} s; stopping"
             )
         st.max_speed = vmax
         return dt
@@ -353,7 +363,8 @@ class Simulation:
         p = self.p
         snap = {f"p.{f}": getattr(p, f).to_numpy() for f in self.SNAPSHOT_FIELDS}
         snap["walls.gamma"] = np.float64(p.walls.gamma[None])
-        meta = dict(n=self.n, time=self.time, steps=self.steps, dt=self.dt, dt_free=self.dt_free,
+        snap["p.v_last"] = p.v_last.to_numpy()
+        meta = dict(net_valid=bool(self.net_valid), n=self.n, time=self.time, steps=self.steps, dt=self.dt, dt_free=self.dt_free,
                     clamped_worst=self.clamped_worst, shape=repr(self.shape),
                     neighbour_overflow_steps=self.neighbour_overflow_steps,
                     neighbour_overflow_worst=self.neighbour_overflow_worst, neighbour_max_worst=self.neighbour_max_worst,
@@ -385,6 +396,11 @@ class Simulation:
         for f in self.SNAPSHOT_FIELDS:
             getattr(p, f).from_numpy(np.asarray(snap[f"p.{f}"]))
         p.walls.gamma[None] = float(snap["walls.gamma"])
+        # the net acceleration's reference (timestep.py); a snapshot from before it: the first step
+        # after the restore is limited by the non-pressure forces
+        if "p.v_last" in snap:
+            p.v_last.from_numpy(np.asarray(snap["p.v_last"]))
+        self.net_valid = bool(meta.get("net_valid", False)) and "p.v_last" in snap
         self.time, self.steps = float(meta["time"]), int(meta["steps"])
         self.dt, self.dt_free = float(meta["dt"]), float(meta["dt_free"])
         self.clamped_worst = int(meta["clamped_worst"])

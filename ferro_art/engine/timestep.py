@@ -1,7 +1,12 @@
 """Adaptive time step: the smallest of the limits that keep explicit SPH stable.
 
 - CFL:           dt <= cfl * h / v_max          (a particle moves less than a fraction of h)
-- acceleration:  dt <= 0.25 sqrt(h / a_max)     (Monaghan 1992; a_max of non-pressure forces)
+- acceleration:  dt <= 0.25 sqrt(h / a_max)     (Monaghan 1992). a_max: with an implicit pressure
+                 (DFSPH) the largest *net* acceleration the particles had over the last step, all
+                 forces and the pressure solve together, |v - v_last| / dt_last; otherwise (WCSPH, the
+                 first step after a reset) that of the non-pressure forces. A force that the pressure
+                 balances (the Kelvin pull under the free surface of a pool over a magnet, 5-6 g) moves
+                 nothing and does not shorten the step; one that moves the fluid does (docs/physics.md 2.x)
 - viscosity:     dt <= 0.125 l^2 / nu, l = h/2  (explicit diffusion; l is the smoothing length, half
                  the cubic spline's support h: with h itself the limit was 4x too large and a
                  viscous pool (nu = 5e-3, presets/stress/viscosity_x1000) blew up in 15 steps)
@@ -17,12 +22,14 @@ import taichi as ti
 
 
 @ti.kernel
-def max_speed_and_acceleration(p: ti.template()) -> ti.types.vector(6, ti.f32):
+def max_speed_and_acceleration(p: ti.template(), inv_dt_last: ti.f32) -> ti.types.vector(7, ti.f32):
     """(max |v|, max |a|, count of non-finite values) over fluid particles, then this step's neighbour
-    build: (neighbours dropped, particles that lost some, their largest count). Folded in here so the
-    step still waits for the device once; the counts are exact in f32 up to 2^24."""
+    build: (neighbours dropped, particles that lost some, their largest count), then the largest net
+    acceleration |v - v_last| * inv_dt_last (0 when inv_dt_last is 0); v_last <- v for the next step.
+    Folded in here so the step still waits for the device once; the counts are exact in f32 up to 2^24."""
     vmax = 0.0
     amax = 0.0
+    anet = 0.0
     bad = 0.0
     for i in range(p.nf[None]):
         v2 = p.v[i].norm_sqr()
@@ -33,9 +40,11 @@ def max_speed_and_acceleration(p: ti.template()) -> ti.types.vector(6, ti.f32):
         else:
             ti.atomic_max(vmax, ti.sqrt(v2))
             ti.atomic_max(amax, ti.sqrt(a2))
+            ti.atomic_max(anet, (p.v[i] - p.v_last[i]).norm() * inv_dt_last)
+        p.v_last[i] = p.v[i]
     g = p.grid
     return ti.Vector([vmax, amax, bad, ti.cast(g.overflow[None], ti.f32), ti.cast(g.overflowed[None], ti.f32),
-                      ti.cast(g.worst[None], ti.f32)])
+                      ti.cast(g.worst[None], ti.f32), anet])
 
 
 def choose_dt(solver, material, h, dx, vmax, amax, extra=None):

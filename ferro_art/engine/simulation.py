@@ -293,7 +293,8 @@ class Simulation:
             raise SimulationError(f"t = {self.time:.5f} s, step {self.steps}: {int(bad)} particles have NaN/Inf state; stopping")
         vmax, amax = float(vmax), float(amax)  # Python floats: dt and time stay float64, never float32
         st.max_acceleration, st.net_acceleration = amax, float(anet) if net else amax
-        dt, st.dt_limit = choose_dt(s.solver, s.material, self.h, self.p.spacing, vmax, st.net_acceleration,
+        # the limit only relaxes where the pressure balances the forces: never below the non-pressure one's
+        dt, st.dt_limit = choose_dt(s.solver, s.material, self.h, self.p.spacing, vmax, min(amax, st.net_acceleration),
                                     self.pressure.dt_limits(self.h, vmax))
         self.dt_free = dt  # the step the limits allow, before a frame's end shortens it (step_toward)
         st.dt_limit_free = st.dt_limit

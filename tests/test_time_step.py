@@ -14,6 +14,7 @@ m/s, 8.92 mm. Nothing was clamped in either.
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from ferro_art.engine.simulation import Simulation
 from ferro_art.scene import load_preset
@@ -53,3 +54,31 @@ def test_the_pressure_gauge_doubles_the_step_over_a_magnet_and_keeps_the_mound()
     # and quiet at the longer step: a few cm/s (measured <= 0.09 m/s; shaking floors reached 0.8-1.3)
     assert v_on < 0.2, v_on
     assert clamped_on == 0 and sim.magnetics.unconverged == 0
+
+
+def test_the_net_acceleration_limit_puts_the_live_step_at_max_dt_with_the_same_pool():
+    """Issue 21.1: with the gauge, the non-pressure force left near the surface (~6 g, balanced by the
+    pressure: the particles' net acceleration is ~1 g) still set the step at ~2.1 ms. The limit now reads
+    the net acceleration over the last step (timestep.py; min with the non-pressure one). Measured here
+    over 0.3-1.5 s: dt mean 2.90 ms (median 3.0 = max_dt, 70 % of the steps) against 2.07; v_max 0.11
+    against 0.10 m/s; the centre's top within 0.1 mm; nothing clamped. The rest of the steps are the net
+    limit catching the floor particles over the magnet (k ~ 0.25 m^2/s^2), whose net acceleration
+    grows over some 3 ms steps (10 -> 50 m/s^2) and falls back at ~2.5 ms."""
+    scene = load_preset(PRESET)
+    max_dt = scene.solver.max_dt
+    sim = Simulation(scene, arch="cpu")
+    assert sim.net_acceleration_limit  # the default
+    dt_net, v_net, z_net = window(sim, 0.3, 0.7)
+    clamped = sim.clamped_worst
+    sim.reset()
+    sim.net_acceleration_limit = False  # the non-pressure forces' limit alone, as before
+    dt_f, v_f, z_f = window(sim, 0.3, 0.7)
+    # the step sits at max_dt most of the time (measured: median 3.0 ms, 70 % of the steps at it)
+    assert np.median(dt_net) == pytest.approx(max_dt), np.median(dt_net)
+    assert (dt_net >= max_dt * (1 - 1e-9)).mean() > 0.5, (dt_net >= max_dt * (1 - 1e-9)).mean()
+    assert dt_net.mean() > 1.25 * dt_f.mean(), (dt_net.mean(), dt_f.mean())  # measured 1.40x
+    # the same pool: as quiet (a 3x faster particle is what only dropping the limit gave) and the same
+    # mound (0.5 mm: a quarter spacing; its scatter between snapshots ~0.2 mm)
+    assert v_net < 0.2 and v_net < 2 * v_f, (v_net, v_f)
+    assert abs(z_net - z_f) < 0.5e-3, (z_net, z_f)
+    assert clamped == 0 and sim.clamped_worst == 0 and sim.magnetics.unconverged == 0

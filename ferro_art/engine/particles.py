@@ -31,7 +31,8 @@ class Particles:
         self.x = vec(n)  # position [m]
         self.v = vec(nf)  # velocity [m/s]
         self.a = vec(nf)  # non-pressure acceleration [m/s^2]
-        self.v_last = vec(nf)  # velocity at the last step's dt choice: the net acceleration (timestep.py)
+        self.v_last = vec(nf)  # velocity and non-pressure acceleration at the last step's dt choice:
+        self.a_last = vec(nf)  # the acceleration the pressure has not yet balanced (timestep.py)
         self.vol = ti.field(ti.f32, n)  # volume [m^3]
         self.rho = ti.field(ti.f32, nf)  # density / rho0
         self.factor = ti.field(ti.f32, nf)  # DFSPH factor a_i [m^2]

@@ -71,7 +71,7 @@ class StepStats:
     dt_limit_free: str = ""  # the limit of the free step, before a frame's end shortened it ("frame")
     max_speed: float = 0.0
     max_acceleration: float = 0.0  # the largest non-pressure acceleration (m/s^2)
-    net_acceleration: float = 0.0  # the largest net one over the last step, the acceleration limit's (timestep.py)
+    net_acceleration: float = 0.0  # the largest unbalanced one (net over the last step + the force's change; timestep.py)
     density_iterations: int = 0
     divergence_iterations: int = 0
     density_error: float = 0.0
@@ -124,6 +124,10 @@ def _shape_diff(a, b) -> str:
 class Simulation:
     """SPH ferrofluid. ``Simulation(scene_or_path, arch="auto")``; ``step()``, ``advance(seconds)``."""
 
+    # the acceleration limit reads the net acceleration over the last step where the pressure is
+    # implicit (timestep.py); False: the non-pressure forces' alone, as before issue 21 (a comparison)
+    net_acceleration_limit = True
+
     def __init__(self, scene, arch: str = "auto"):
         if not hasattr(scene, "solver"):
             scene = load_preset(scene)
@@ -171,6 +175,7 @@ class Simulation:
         """The scene's values (no field is allocated): forces, gravity, solver settings."""
         self.scene = s
         self.gravity = ti.Vector(list(s.solver.gravity))
+        self.gravity_norm = math.sqrt(sum(float(c) ** 2 for c in s.solver.gravity))
         self.pressure.configure(s)
         if self.magnetics is not None:
             self.magnetics.configure(s)
@@ -197,6 +202,7 @@ class Simulation:
         p.v.fill(0.0)
         p.a.fill(0.0)
         p.v_last.fill(0.0)
+        p.a_last.fill(0.0)
         self.net_valid = False  # p.v_last holds the velocities of the last step's dt choice (_choose_dt)
         self.pressure.reset()
         if self.magnetics is not None:
@@ -281,7 +287,7 @@ class Simulation:
         s, st = self.scene, self.stats
         # the net acceleration over the last step (timestep.py): with an implicit pressure only, and
         # once there is a last step
-        net = self.net_valid and self.pressure.name == "dfsph" and self.dt > 0
+        net = self.net_acceleration_limit and self.net_valid and self.pressure.name == "dfsph" and self.dt > 0
         vmax, amax, bad, dropped, lost, most, anet = max_speed_and_acceleration(self.p, 1.0 / self.dt if net else 0.0)
         self.net_valid = True
         st.neighbour_overflow, st.neighbour_overflow_particles, st.neighbour_max = int(dropped), int(lost), int(most)
@@ -293,8 +299,10 @@ class Simulation:
             raise SimulationError(f"t = {self.time:.5f} s, step {self.steps}: {int(bad)} particles have NaN/Inf state; stopping")
         vmax, amax = float(vmax), float(amax)  # Python floats: dt and time stay float64, never float32
         st.max_acceleration, st.net_acceleration = amax, float(anet) if net else amax
-        # the limit only relaxes where the pressure balances the forces: never below the non-pressure one's
-        dt, st.dt_limit = choose_dt(s.solver, s.material, self.h, self.p.spacing, vmax, min(amax, st.net_acceleration),
+        # the limit only relaxes where the pressure balances the forces: never below the non-pressure
+        # one's, never beyond gravity's (timestep.py)
+        a_lim = max(min(amax, st.net_acceleration), min(amax, self.gravity_norm))
+        dt, st.dt_limit = choose_dt(s.solver, s.material, self.h, self.p.spacing, vmax, a_lim,
                                     self.pressure.dt_limits(self.h, vmax))
         self.dt_free = dt  # the step the limits allow, before a frame's end shortens it (step_toward)
         st.dt_limit_free = st.dt_limit
@@ -365,6 +373,7 @@ class Simulation:
         snap = {f"p.{f}": getattr(p, f).to_numpy() for f in self.SNAPSHOT_FIELDS}
         snap["walls.gamma"] = np.float64(p.walls.gamma[None])
         snap["p.v_last"] = p.v_last.to_numpy()
+        snap["p.a_last"] = p.a_last.to_numpy()
         meta = dict(net_valid=bool(self.net_valid), n=self.n, time=self.time, steps=self.steps, dt=self.dt, dt_free=self.dt_free,
                     clamped_worst=self.clamped_worst, shape=repr(self.shape),
                     neighbour_overflow_steps=self.neighbour_overflow_steps,
@@ -399,9 +408,11 @@ class Simulation:
         p.walls.gamma[None] = float(snap["walls.gamma"])
         # the net acceleration's reference (timestep.py); a snapshot from before it: the first step
         # after the restore is limited by the non-pressure forces
-        if "p.v_last" in snap:
+        ok = "p.v_last" in snap and "p.a_last" in snap
+        if ok:
             p.v_last.from_numpy(np.asarray(snap["p.v_last"]))
-        self.net_valid = bool(meta.get("net_valid", False)) and "p.v_last" in snap
+            p.a_last.from_numpy(np.asarray(snap["p.a_last"]))
+        self.net_valid = bool(meta.get("net_valid", False)) and ok
         self.time, self.steps = float(meta["time"]), int(meta["steps"])
         self.dt, self.dt_free = float(meta["dt"]), float(meta["dt_free"])
         self.clamped_worst = int(meta["clamped_worst"])

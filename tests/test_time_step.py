@@ -58,12 +58,13 @@ def test_the_pressure_gauge_doubles_the_step_over_a_magnet_and_keeps_the_mound()
 
 def test_the_net_acceleration_limit_puts_the_live_step_at_max_dt_with_the_same_pool():
     """Issue 21.1: with the gauge, the non-pressure force left near the surface (~6 g, balanced by the
-    pressure: the particles' net acceleration is ~1 g) still set the step at ~2.1 ms. The limit now reads
-    the net acceleration over the last step (timestep.py; min with the non-pressure one). Measured here
-    over 0.3-1.5 s: dt mean 2.90 ms (median 3.0 = max_dt, 70 % of the steps) against 2.07; v_max 0.11
-    against 0.10 m/s; the centre's top within 0.1 mm; nothing clamped. The rest of the steps are the net
-    limit catching the floor particles over the magnet (k ~ 0.25 m^2/s^2), whose net acceleration
-    grows over some 3 ms steps (10 -> 50 m/s^2) and falls back at ~2.5 ms."""
+    pressure: those particles' net acceleration is ~1 g) still set the step at ~2.1 ms. The limit now
+    reads the acceleration the pressure has not balanced (timestep.py: the net one over the last step
+    plus the force's change since, between gravity's and the non-pressure one). Measured over 0.3-1.5 s,
+    one run each: dt mean 2.82 ms (median 3.0 = max_dt, 56 % of the steps) against 2.07; v_max 0.099
+    m/s both; the centre's top (t > 1 s) 9.02 against 8.89 mm; nothing clamped. The other steps are
+    the limit catching the floor particles over the magnet (k ~ 0.25 m^2/s^2), whose net acceleration
+    grows over some 3 ms steps (10 -> 50 m/s^2) and falls back at ~2.3 ms."""
     scene = load_preset(PRESET)
     max_dt = scene.solver.max_dt
     sim = Simulation(scene, arch="cpu")
@@ -73,10 +74,10 @@ def test_the_net_acceleration_limit_puts_the_live_step_at_max_dt_with_the_same_p
     sim.reset()
     sim.net_acceleration_limit = False  # the non-pressure forces' limit alone, as before
     dt_f, v_f, z_f = window(sim, 0.3, 0.7)
-    # the step sits at max_dt most of the time (measured: median 3.0 ms, 70 % of the steps at it)
+    # the step sits at max_dt most of the time (measured over 0.3-1.5 s: median 3.0 ms, 56 % of the steps)
     assert np.median(dt_net) == pytest.approx(max_dt), np.median(dt_net)
     assert (dt_net >= max_dt * (1 - 1e-9)).mean() > 0.5, (dt_net >= max_dt * (1 - 1e-9)).mean()
-    assert dt_net.mean() > 1.25 * dt_f.mean(), (dt_net.mean(), dt_f.mean())  # measured 1.40x
+    assert dt_net.mean() > 1.25 * dt_f.mean(), (dt_net.mean(), dt_f.mean())  # measured 1.36x
     # the same pool: as quiet (a 3x faster particle is what only dropping the limit gave) and the same
     # mound (0.5 mm: a quarter spacing; its scatter between snapshots ~0.2 mm)
     assert v_net < 0.2 and v_net < 2 * v_f, (v_net, v_f)

@@ -31,6 +31,8 @@ class Particles:
         self.x = vec(cap)  # position [m]
         self.v = vec(cap)  # velocity [m/s]
         self.a = vec(cap)  # non-pressure acceleration [m/s^2]
+        self.v_last = vec(cap)  # velocity and non-pressure acceleration at the last step's dt choice:
+        self.a_last = vec(cap)  # the acceleration the pressure has not yet balanced (timestep.py)
         self.vol = ti.field(ti.f32, cap)  # volume [m^3]
         self.rho = ti.field(ti.f32, cap)  # density / rho0
         self.factor = ti.field(ti.f32, cap)  # DFSPH factor a_i [m^2]

@@ -5,7 +5,7 @@ Taichi is imported lazily so that ``ferro-art --help`` and preset validation sta
 """
 import os as _os
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"  # bumped when trajectories change: frame caches of another version are not resumed (run/cache.py)
 
 # Taichi prints a banner to stdout at import: stdout may carry raw video (`live --stream -`).
 _os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")

@@ -232,8 +232,12 @@ def main():
           f"(sent {a.resets}/{a.switches}/{a.reloads}); builds {ev.get('builds')} (at start {st0.get('events', {}).get('builds')})")
     for name, (pa, pb) in phases.items():
         fr = [s for s in stamps if pa <= s <= pb]
-        w = min((sum(1 for s in fr if t <= s < t + win) for t in
-                 [pa + 0.25 * i for i in range(int((pb - pa - win) / 0.25) + 1)]), default=0)
+        if pb - pa < win:  # no whole window fits: say so instead of a 0 % "worst window"
+            print(f"  {name}: {pb - pa:.1f} s, shorter than a {win:.0f}-s window; "
+                  f"{len(fr) / max(pb - pa, 1e-9):.2f} fps over the phase")
+            continue
+        w = min(sum(1 for s in fr if t <= s < t + win) for t in
+                [pa + 0.25 * i for i in range(int((pb - pa - win) / 0.25) + 1)])
         print(f"  {name}: worst {win:.0f}-s window {w} frames = {w / (win * steady_fps) * 100:.0f} % of steady; "
               f"{len(fr) / (pb - pa):.2f} fps over the phase")
     print(f"time to apply at the frame boundary (max): {ev.get('max_ms')} ms; a request waits at most one "

@@ -53,10 +53,20 @@ def test_render_mp4_has_the_frames_and_size(tmp_path):
     assert len(list(exp.glob("frame_*.ply"))) == 10 and len(list(exp.glob("surface_*.obj"))) == 10
     obj = (exp / "surface_00009.obj").read_text().splitlines()
     verts = np.array([list(map(float, l.split()[1:])) for l in obj if l.startswith("v ")])
-    # the pool's surface mesh spans the container floor-wise and sits near the fluid height (6 mm)
+    # the pool's surface mesh spans the container floor-wise and, over the centre, covers the fluid the
+    # same frame's particles show: not below the flat pool's 6 mm (the dipole below heaps it; the
+    # mound's top moves 8-12 mm over 0.4-1 s, measured with either time-step limit, so no fixed height),
+    # and not above the highest particle there by more than a spacing (the surface is an iso-level
+    # around the particles, within about half a spacing of the outer ones)
     assert verts[:, 0].min() < 0.003 and verts[:, 0].max() > 0.027
-    top = verts[(np.abs(verts[:, 0] - 0.015) < 0.005) & (np.abs(verts[:, 1] - 0.015) < 0.005), 2].max()
-    assert 0.003 < top < 0.01, top
+    centre = lambda p: (np.abs(p[:, 0] - 0.015) < 0.005) & (np.abs(p[:, 1] - 0.015) < 0.005)  # noqa: E731
+    top = verts[centre(verts), 2].max()
+    ply = (exp / "frame_00009.ply").read_bytes()
+    head, body = ply.split(b"end_header\n", 1)
+    cols = head.count(b"property float")
+    x = np.frombuffer(body, "<f4").reshape(-1, cols)[:, :3]
+    spacing = small_scene()["particles"]["spacing"]
+    assert 0.006 - 0.5 * spacing < top < x[centre(x), 2].max() + spacing, (top, x[centre(x), 2].max())
     n, _ = imageio_ffmpeg.count_frames_and_secs(str(out))
     assert n == 10
     info = probe(str(out))

@@ -109,21 +109,29 @@ def taichi_cpu(request):
 CLIP_FRAMES, CLIP_FPS = 8, 24.0
 
 
-def clip_scene_dict(audio_file):
-    """Six hundred particles over a dipole whose strength follows a pulsed tone (audio-reactive, so
-    the cached magnet states carry the track), spikes on within the clip (fast time constant)."""
+def pool_over_dipole(**sections) -> dict:
+    """A 6 mm pool of six hundred particles (3 mm apart) in a 3 cm box over a point dipole: the
+    small magnet scene of several tests; ``sections`` add or replace top-level sections."""
     return {
         "version": 1,
         "container": {"size": [0.03, 0.03, 0.03]},
         "fluid": [{"min": [0, 0, 0], "max": [0.03, 0.03, 0.006]}],
         "particles": {"spacing": 0.003},
         "magnets": [{"type": "dipole", "position": [0.015, 0.015, -0.006], "strength": 0.3}],
+        **sections,
+    }
+
+
+def clip_scene_dict(audio_file):
+    """Six hundred particles over a dipole whose strength follows a pulsed tone (audio-reactive, so
+    the cached magnet states carry the track), spikes on within the clip (fast time constant)."""
+    return pool_over_dipole(**{
         "magnetization": {"method": "external"},
         "spikes": {"time_constant": 0.05},
         "render": {"width": 96, "height": 64, "fps": CLIP_FPS, "grid": 32},
         "inputs": {"audio": {"file": str(audio_file), "feature": "envelope", "magnet": 0, "target": "strength",
                              "min": 0.3, "max": 1.0}},
-    }
+    })
 
 
 def write_tone(path, seconds=1.0, rate=22050):

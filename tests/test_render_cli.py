@@ -11,6 +11,8 @@ import imageio_ffmpeg
 import numpy as np
 import pytest
 
+from conftest import pool_over_dipole
+
 from ferro_art.io.sinks import probe
 from ferro_art.scene.paper import to_toml
 
@@ -18,17 +20,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def small_scene(**extra):
-    d = {
-        "version": 1,
-        "container": {"size": [0.03, 0.03, 0.03]},
-        "fluid": [{"min": [0, 0, 0], "max": [0.03, 0.03, 0.006]}],
-        "particles": {"spacing": 0.003},
-        "magnets": [{"type": "dipole", "position": [0.015, 0.015, -0.006], "strength": 0.3}],
-        "magnetization": {"method": "external"},
-        "render": {"width": 160, "height": 90, "fps": 24.0, "grid": 32},
-    }
-    d.update(extra)
-    return d
+    return pool_over_dipole(**{"magnetization": {"method": "external"},
+                               "render": {"width": 160, "height": 90, "fps": 24.0, "grid": 32}, **extra})
 
 
 def cli(*args, **kw):

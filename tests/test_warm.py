@@ -9,21 +9,16 @@ import subprocess
 import sys
 from pathlib import Path
 
+from conftest import pool_over_dipole
+
 from ferro_art.scene.paper import to_toml
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def tiny_scene() -> dict:
-    """A few hundred particles over a dipole, all-pairs solve and spikes on: every stage compiles."""
-    return {
-        "version": 1,
-        "container": {"size": [0.024, 0.024, 0.024]},
-        "fluid": [{"min": [0, 0, 0], "max": [0.024, 0.024, 0.006]}],
-        "particles": {"spacing": 0.003},
-        "magnets": [{"type": "dipole", "position": [0.012, 0.012, -0.006], "strength": 0.3}],
-        "render": {"width": 64, "height": 48, "fps": 15.0, "grid": 24},
-    }
+    """The small pool over a dipole, the all-pairs solve (the default) and spikes on: every stage compiles."""
+    return pool_over_dipole(render={"width": 64, "height": 48, "fps": 15.0, "grid": 24})
 
 
 def cache_files(folder: Path) -> set:
